@@ -1,0 +1,325 @@
+"""Scene / calibration config: one TOML file per experiment.
+
+The scene says what is there (walls, friction, polariscope, image layout,
+size classes) and carries the calibration (metres per pixel, fringe value).
+It is validated on load — a wrong or missing value is a one-line
+:class:`ConfigError` naming the key and the file — and written into every
+output (:meth:`Scene.to_toml`).
+
+Example (every key; those with a default may be left out)::
+
+    [scene]
+    name = "biax-run-12"
+    meters_per_pixel = 1.0e-4   # m/px
+    polariscope = "dark"        # "dark" | "bright"
+    walls = true                # straight walls bound the packing
+    periodic = false            # periodic cell (simulations only)
+    friction = 0.5              # μ; 0 means frictionless (solve f_n only)
+    shear = false               # pure-shear state (principal-frame analysis)
+    expected_grains = 120       # optional: a check on detection, not a tuning knob
+
+    [material]
+    fringe_value = 200.0        # f_σ = λ/C, N/m
+    thickness = 3.0e-3          # m
+
+    [images]
+    layout = "rgb"              # "rgb": one image, channels below; "pair": two images
+    particle_channel = "red"    # rgb only: the unpolarized (disk) channel
+    fringe_channel = "green"    # rgb only: the polarized (fringe) channel
+    polarized_pattern = "*_pol.*"      # pair only: glob of the fringe images
+    unpolarized_pattern = "*_unpol.*"  # pair only: glob of the disk images
+    blur_px = 0.7               # camera's Gaussian blur sigma (px), used by the fit model
+
+    [[size_classes]]            # at least one
+    name = "small"
+    radius_px = 30.0
+
+    [[size_classes]]
+    name = "large"
+    radius_px = 42.0
+
+    [walls]                     # optional wall positions (px); detected when absent
+    left = 12.0
+    right = 1010.0
+    top = 8.0
+    bottom = 1000.0
+
+    [solve]
+    preset = "balanced"         # "fast" | "balanced" | "accurate"
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CHANNELS = ("red", "green", "blue")
+PRESETS = ("fast", "balanced", "accurate")
+
+
+class ConfigError(ValueError):
+    """A config value that is wrong or missing; the message names the file and key."""
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file; a missing or malformed file is a one-line ConfigError."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+class _Reader:
+    """Typed access to one table of a TOML document, with errors naming file and key."""
+
+    def __init__(self, table: dict[str, Any], prefix: str, source: str):
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: [{prefix}] must be a table")
+        self.table, self.prefix, self.source = table, prefix, source
+        self.used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.prefix}.{key}" if self.prefix else key
+
+    def fail(self, key: str, problem: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {self._key(key)} {problem}")
+
+    def get(self, key: str, kind: type | tuple, default: Any = dataclasses.MISSING) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            if default is dataclasses.MISSING:
+                raise self.fail(key, "is missing")
+            return default
+        value = self.table[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if bool not in kinds and isinstance(value, bool) or not isinstance(value, kinds):
+            names = " or ".join(k.__name__ for k in kinds)
+            raise self.fail(key, f"must be {names}, got {value!r}")
+        return value
+
+    def positive(self, key: str, default: Any = dataclasses.MISSING) -> float:
+        value = self.get(key, float, default)
+        if value is not None and not value > 0:
+            raise self.fail(key, f"must be > 0, got {value!r}")
+        return value
+
+    def choice(self, key: str, options: tuple[str, ...], default: Any = dataclasses.MISSING):
+        value = self.get(key, str, default)
+        if value not in options:
+            raise self.fail(key, f"must be one of {', '.join(options)}, got {value!r}")
+        return value
+
+    def no_unknown(self) -> None:
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            raise self.fail(unknown[0], "is not a known key")
+
+
+@dataclass(frozen=True)
+class SizeClass:
+    """One grain size class: its name and nominal radius in pixels."""
+
+    name: str
+    radius_px: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Calibration and choices of one experiment (or synthetic scene); SI units."""
+
+    meters_per_pixel: float
+    fringe_value: float
+    size_classes: tuple[SizeClass, ...]
+    name: str = "scene"
+    polariscope: str = "dark"
+    walls: bool = True
+    periodic: bool = False
+    friction: float = 0.0
+    shear: bool = False
+    expected_grains: int | None = None
+    thickness: float = 3.0e-3
+    layout: str = "rgb"
+    particle_channel: str = "red"
+    fringe_channel: str = "green"
+    polarized_pattern: str = "*_pol.*"
+    unpolarized_pattern: str = "*_unpol.*"
+    blur_px: float = 0.0
+    wall_positions_px: dict[str, float] = field(default_factory=dict)
+    preset: str = "balanced"
+    source: str = "<in memory>"
+
+    @property
+    def frictionless(self) -> bool:
+        return self.friction == 0.0
+
+    @property
+    def radii_px(self) -> tuple[float, ...]:
+        return tuple(c.radius_px for c in self.size_classes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scene as the nested dict of its TOML file."""
+        doc: dict[str, Any] = {
+            "scene": {
+                "name": self.name,
+                "meters_per_pixel": self.meters_per_pixel,
+                "polariscope": self.polariscope,
+                "walls": self.walls,
+                "periodic": self.periodic,
+                "friction": self.friction,
+                "shear": self.shear,
+            },
+            "material": {"fringe_value": self.fringe_value, "thickness": self.thickness},
+            "images": {"layout": self.layout, "blur_px": self.blur_px},
+            "size_classes": [
+                {"name": c.name, "radius_px": c.radius_px} for c in self.size_classes
+            ],
+            "solve": {"preset": self.preset},
+        }
+        if self.expected_grains is not None:
+            doc["scene"]["expected_grains"] = self.expected_grains
+        if self.layout == "rgb":
+            doc["images"].update(
+                particle_channel=self.particle_channel, fringe_channel=self.fringe_channel
+            )
+        else:
+            doc["images"].update(
+                polarized_pattern=self.polarized_pattern,
+                unpolarized_pattern=self.unpolarized_pattern,
+            )
+        if self.wall_positions_px:
+            doc["walls"] = dict(self.wall_positions_px)
+        return doc
+
+    def to_toml(self) -> str:
+        """The scene as TOML text, loadable by :func:`load_scene`."""
+        return dumps_toml(self.to_dict())
+
+    def replace(self, **changes: Any) -> Scene:
+        return dataclasses.replace(self, **changes)
+
+
+def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
+    """Build and validate a Scene from a parsed TOML document."""
+    allowed = {"scene", "material", "images", "size_classes", "walls", "solve"}
+    unknown = sorted(set(doc) - allowed)
+    if unknown:
+        raise ConfigError(f"{source}: [{unknown[0]}] is not a known table")
+    if "scene" not in doc:
+        raise ConfigError(f"{source}: [scene] is missing")
+    s = _Reader(doc["scene"], "scene", source)
+    m = _Reader(doc.get("material", {}), "material", source)
+    im = _Reader(doc.get("images", {}), "images", source)
+    so = _Reader(doc.get("solve", {}), "solve", source)
+
+    friction = s.get("friction", float, 0.0)
+    if friction < 0:
+        raise s.fail("friction", f"must be >= 0, got {friction!r}")
+    expected = s.get("expected_grains", int, None)
+    if expected is not None and expected <= 0:
+        raise s.fail("expected_grains", f"must be a positive integer, got {expected!r}")
+    layout = im.choice("layout", ("rgb", "pair"), "rgb")
+    particle = im.choice("particle_channel", CHANNELS, "red")
+    fringe = im.choice("fringe_channel", CHANNELS, "green")
+    if layout == "rgb" and particle == fringe:
+        raise im.fail("fringe_channel", f"must differ from particle_channel ({particle!r})")
+    blur = im.get("blur_px", float, 0.0)
+    if blur < 0:
+        raise im.fail("blur_px", f"must be >= 0, got {blur!r}")
+    periodic = s.get("periodic", bool, False)
+    walls = s.get("walls", bool, not periodic)
+    if periodic and walls:
+        raise s.fail("walls", "cannot be true in a periodic scene")
+
+    raw_classes = doc.get("size_classes")
+    if not isinstance(raw_classes, list) or not raw_classes:
+        raise ConfigError(f"{source}: [[size_classes]] is missing (give at least one)")
+    classes = []
+    for k, table in enumerate(raw_classes):
+        c = _Reader(table, f"size_classes[{k}]", source)
+        classes.append(SizeClass(c.get("name", str), c.positive("radius_px")))
+        c.no_unknown()
+    names = [c.name for c in classes]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{source}: size_classes names must be unique, got {names}")
+
+    wall_positions: dict[str, float] = {}
+    if "walls" in doc:
+        w = _Reader(doc["walls"], "walls", source)
+        for key in ("left", "right", "top", "bottom"):
+            value = w.get(key, float, None)
+            if value is not None:
+                wall_positions[key] = value
+        w.no_unknown()
+
+    scene = Scene(
+        name=s.get("name", str, "scene"),
+        meters_per_pixel=s.positive("meters_per_pixel"),
+        polariscope=s.choice("polariscope", ("dark", "bright"), "dark"),
+        walls=walls,
+        periodic=periodic,
+        friction=friction,
+        shear=s.get("shear", bool, False),
+        expected_grains=expected,
+        fringe_value=m.positive("fringe_value"),
+        thickness=m.positive("thickness", 3.0e-3),
+        layout=layout,
+        particle_channel=particle,
+        fringe_channel=fringe,
+        polarized_pattern=im.get("polarized_pattern", str, "*_pol.*"),
+        unpolarized_pattern=im.get("unpolarized_pattern", str, "*_unpol.*"),
+        blur_px=blur,
+        size_classes=tuple(classes),
+        wall_positions_px=wall_positions,
+        preset=so.choice("preset", PRESETS, "balanced"),
+        source=source,
+    )
+    for reader in (s, m, im, so):
+        reader.no_unknown()
+    return scene
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Load and validate a scene TOML file (see module docstring for the format)."""
+    return scene_from_dict(load_toml(path), source=str(path))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dumps_toml(doc: dict[str, Any]) -> str:
+    """Write a nested dict (tables, arrays of tables, scalars, lists) as TOML text."""
+    lines: list[str] = []
+    top = {k: v for k, v in doc.items() if not isinstance(v, dict | list) or _is_plain_list(v)}
+    for key, value in top.items():
+        lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            lines += ["", f"[{key}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+        elif isinstance(value, list) and not _is_plain_list(value):
+            for item in value:
+                lines += ["", f"[[{key}]]"]
+                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _is_plain_list(value: Any) -> bool:
+    return isinstance(value, list | tuple) and not any(isinstance(v, dict) for v in value)

@@ -1,0 +1,142 @@
+"""The two tables every stage passes on: grains and contacts.
+
+Grain table, one row per grain:
+
+=============  =====  ====================================================
+column         unit   meaning
+=============  =====  ====================================================
+id             —      integer grain id, unique within a frame
+x, y, r        m      centre (image frame: x = column, y = row, y down), radius
+x_px, y_px,    px     the same at the image edge (absent for pure simulations)
+r_px
+=============  =====  ====================================================
+
+Optional grain columns: ``size_class`` (str), ``z`` (contact number),
+``rattler`` (bool), ``edge`` (bool: cut by the image border or a wall),
+``frame`` (int).
+
+Contact table, *directed*: one row per grain per contact. A grain–grain
+contact appears twice, as (i, j) and (j, i), sharing ``contact_id``; a
+grain–wall contact appears once with ``j = WALL`` and the wall's name in
+``wall``.
+
+=============  =====  ====================================================
+column         unit   meaning
+=============  =====  ====================================================
+contact_id     —      id shared by both rows of one contact
+i              —      grain the force acts on
+j              —      neighbour grain id, or ``WALL`` (-1)
+wall           —      wall name (``left``, ``right``, ``top``, ``bottom``) or ""
+beta           rad    contact angle seen from i's centre, from +x towards +y
+f_n            N      normal force on i, > 0 compressive (towards i's centre)
+f_t            N      tangential force on i along t̂ = (−sin β, cos β)
+=============  =====  ====================================================
+
+The force on i is ``f = −f_n n̂_out + f_t t̂`` with ``n̂_out = (cos β, sin β)``.
+With this convention both rows of a grain–grain contact carry the *same*
+``f_n`` and ``f_t`` (reciprocity f_ji = −f_ij flips n̂_out and t̂ together).
+Optional contact columns: ``x, y`` (m) and ``x_px, y_px`` of the contact
+point, ``overlap`` (m), ``frame``, evidence and error columns added by stages.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+WALL = -1
+WALL_NAMES = ("left", "right", "top", "bottom")
+GRAIN_COLUMNS = ("id", "x", "y", "r")
+CONTACT_COLUMNS = ("contact_id", "i", "j", "wall", "beta", "f_n", "f_t")
+
+
+class TableError(ValueError):
+    """A grain or contact table that breaks the schema; the message names the source."""
+
+
+def _require(df: pd.DataFrame, columns, what: str, source: str) -> None:
+    if not isinstance(df, pd.DataFrame):
+        raise TableError(f"{source}: {what} must be a pandas DataFrame, got {type(df).__name__}")
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise TableError(f"{source}: {what} lacks column(s) {', '.join(missing)}")
+
+
+def _finite(df: pd.DataFrame, columns, what: str, source: str) -> None:
+    for c in columns:
+        values = df[c].to_numpy(dtype=float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise TableError(
+                f"{source}: {what} column {c!r} has {int(bad.sum())} non-finite value(s), "
+                f"first at row {row}"
+            )
+
+
+def check_grains(grains: pd.DataFrame, source: str = "grain table") -> pd.DataFrame:
+    """Validate a grain table (see module docstring); return it unchanged."""
+    _require(grains, GRAIN_COLUMNS, "grain table", source)
+    if len(grains) == 0:
+        raise TableError(f"{source}: grain table is empty")
+    _finite(grains, ("x", "y", "r"), "grain table", source)
+    if (grains["r"].to_numpy(dtype=float) <= 0).any():
+        raise TableError(f"{source}: grain table has radius <= 0")
+    if grains["id"].duplicated().any():
+        dup = grains["id"][grains["id"].duplicated()].iloc[0]
+        raise TableError(f"{source}: grain id {dup} appears more than once")
+    return grains
+
+
+def check_contacts(
+    contacts: pd.DataFrame,
+    grains: pd.DataFrame | None = None,
+    source: str = "contact table",
+    forces: bool = True,
+) -> pd.DataFrame:
+    """Validate a contact table; with ``grains``, also that every id it names exists.
+
+    ``forces=False`` checks geometry only (before the solve, f_n/f_t may be absent).
+    """
+    columns = CONTACT_COLUMNS if forces else ("contact_id", "i", "j", "wall", "beta")
+    _require(contacts, columns, "contact table", source)
+    _finite(contacts, ("beta",) + (("f_n", "f_t") if forces else ()), "contact table", source)
+    if grains is not None:
+        known = set(grains["id"].to_numpy().tolist())
+        named = set(contacts["i"].to_numpy().tolist())
+        named |= set(contacts.loc[contacts["j"] != WALL, "j"].to_numpy().tolist())
+        unknown = sorted(named - known)
+        if unknown:
+            raise TableError(
+                f"{source}: contact table names {len(unknown)} unknown grain id(s), "
+                f"e.g. {unknown[:5]}"
+            )
+    walls = contacts.loc[contacts["j"] == WALL, "wall"]
+    odd = sorted(set(walls.astype(str)) - set(WALL_NAMES))
+    if odd:
+        raise TableError(f"{source}: wall contact(s) with unknown wall name(s) {odd}")
+    return contacts
+
+
+def empty_contacts() -> pd.DataFrame:
+    """A contact table with the schema's columns and no rows."""
+    return pd.DataFrame(
+        {
+            "contact_id": pd.Series(dtype=int),
+            "i": pd.Series(dtype=int),
+            "j": pd.Series(dtype=int),
+            "wall": pd.Series(dtype=str),
+            "beta": pd.Series(dtype=float),
+            "f_n": pd.Series(dtype=float),
+            "f_t": pd.Series(dtype=float),
+        }
+    )
+
+
+def force_vectors(contacts: pd.DataFrame) -> np.ndarray:
+    """Force on grain i of each row as (n, 2) array in N: f = −f_n n̂_out + f_t t̂."""
+    beta = contacts["beta"].to_numpy(dtype=float)
+    f_n = contacts["f_n"].to_numpy(dtype=float)
+    f_t = contacts["f_t"].to_numpy(dtype=float)
+    c, s = np.cos(beta), np.sin(beta)
+    return np.column_stack((-f_n * c - f_t * s, -f_n * s + f_t * c))
