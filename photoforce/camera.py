@@ -72,4 +72,6 @@ class Camera:
         return asdict(self)
 
 
-NOISELESS = Camera(background=0.0, gain=1.0, blur_px=0.0, photons=None, read_noise=0.0, bit_depth=16)
+NOISELESS = Camera(
+    background=0.0, gain=1.0, blur_px=0.0, photons=None, read_noise=0.0, bit_depth=16
+)

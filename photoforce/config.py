@@ -179,9 +179,7 @@ class Scene:
             },
             "material": {"fringe_value": self.fringe_value, "thickness": self.thickness},
             "images": {"layout": self.layout, "blur_px": self.blur_px},
-            "size_classes": [
-                {"name": c.name, "radius_px": c.radius_px} for c in self.size_classes
-            ],
+            "size_classes": [{"name": c.name, "radius_px": c.radius_px} for c in self.size_classes],
             "solve": {"preset": self.preset},
         }
         if self.expected_grains is not None:

@@ -200,6 +200,8 @@ def write_frame(frame: SyntheticFrame, folder: str | Path, stem: str, scene: Sce
     paths += [
         write_csv(truth / f"{stem}_grains.csv", frame.grains),
         write_csv(truth / f"{stem}_contacts.csv", frame.contacts),
-        write_json(truth / f"{stem}_camera.json", {**frame.camera.to_dict(), "walls_px": frame.walls_px}),
+        write_json(
+            truth / f"{stem}_camera.json", {**frame.camera.to_dict(), "walls_px": frame.walls_px}
+        ),
     ]
     return paths

@@ -126,7 +126,9 @@ def test_reference_points(shared_data):
         order = pe.fringe_order(ref["x_m"], ref["y_m"], *args, fringe_value)
         # The CSV prints 10 significant digits (inputs too): compare at 1e-9 of the case's scale.
         top = ref["fringe_order"].abs().max()
-        np.testing.assert_allclose(order, ref["fringe_order"], rtol=1e-9, atol=1e-9 * top, err_msg=case)
+        np.testing.assert_allclose(
+            order, ref["fringe_order"], rtol=1e-9, atol=1e-9 * top, err_msg=case
+        )
         # |dI/dN| ≤ π: a 1e-9 relative error of N (the CSV's precision) moves I by ≤ π·N·1e-9.
         dark = pe.intensity(ref["x_m"], ref["y_m"], *args, fringe_value, "dark")
         bound = 1e-9 * (1 + np.pi * ref["fringe_order"].to_numpy())
