@@ -1,4 +1,4 @@
-"""Files in and out: atomic writes of images, tables and text.
+"""Files in and out: image frames in; atomic writes of images, tables and text.
 
 Every output is written to a temporary file beside its target and moved into
 place with ``os.replace``, so an interrupted run never leaves a half-written
@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
+
+from photoforce.config import CHANNELS
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -57,7 +61,7 @@ def write_csv(path: str | Path, table: pd.DataFrame) -> Path:
 
 
 def write_image(path: str | Path, image: np.ndarray) -> Path:
-    """An 8- or 16-bit image (grey (H, W) or RGB (H, W, 3), RGB order) in the format of the suffix."""
+    """Write an 8/16-bit image, grey (H, W) or RGB (H, W, 3), in the format of the suffix."""
     path = Path(path)
     if image.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"{path}: image must be uint8 or uint16, got {image.dtype}")
@@ -67,3 +71,228 @@ def write_image(path: str | Path, image: np.ndarray) -> Path:
     if not ok:
         raise ValueError(f"{path}: OpenCV cannot encode an image of this kind")
     return atomic_write_bytes(path, buffer.tobytes())
+
+
+# --------------------------------------------------------------------------------------
+# frames in
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+_SIGNATURES = {
+    b"\x89PNG\r\n\x1a\n": "PNG",
+    b"II*\x00": "TIFF",
+    b"MM\x00*": "TIFF",
+    b"\xff\xd8\xff": "JPEG",
+}
+
+
+class FrameError(ValueError):
+    """A frame that cannot be read; the message is one line naming the file and the problem."""
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One frame of a folder: its name and image paths (fringe/particle; one path for rgb).
+
+    In the pair layout ``fringe_path`` or ``particle_path`` is None where the partner
+    image is missing; :func:`read_frame` then raises a :class:`FrameError`.
+    """
+
+    name: str
+    fringe_path: Path | None
+    particle_path: Path | None
+
+    @property
+    def paths(self) -> tuple[Path, ...]:
+        return tuple(dict.fromkeys(p for p in (self.fringe_path, self.particle_path) if p))
+
+
+@dataclass
+class Frame:
+    """A frame's two images as float arrays in [0, 1] (fraction of full scale).
+
+    ``saturated`` marks fringe pixels at full scale; ``bit_depth`` is 8 or 16.
+    """
+
+    name: str
+    paths: tuple[Path, ...]
+    fringe: np.ndarray
+    particle: np.ndarray
+    bit_depth: int
+    saturated: np.ndarray
+
+    @property
+    def path(self) -> Path:
+        return self.paths[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.fringe.shape
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key that orders embedded numbers by value: frame_2 before frame_10."""
+    return tuple(int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name))
+
+
+def sniff_format(path: Path) -> str | None:
+    """'PNG', 'TIFF' or 'JPEG' from the file's first bytes (not its name); None otherwise."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(8)
+    except OSError:
+        return None
+    return next((fmt for sig, fmt in _SIGNATURES.items() if head.startswith(sig)), None)
+
+
+def _glob_regex(pattern: str) -> re.Pattern:
+    """A glob (``*``, ``?``) as a regex whose groups capture what each wildcard matched."""
+    parts = ["(.*)" if ch == "*" else "(.)" if ch == "?" else re.escape(ch) for ch in pattern]
+    return re.compile("".join(parts) + r"\Z", re.IGNORECASE)
+
+
+def _stem_pattern(pattern: str) -> str:
+    """The pattern without a trailing suffix wildcard (``*_pol.*`` → ``*_pol``)."""
+    return pattern[:-2] if pattern.endswith(".*") else pattern
+
+
+def _pair_key(path: Path, regex: re.Pattern, on_stem: bool) -> str | None:
+    match = regex.match(path.stem if on_stem else path.name)
+    return None if match is None else "*".join(match.groups())
+
+
+def list_frames(folder: str | Path, scene) -> list[FrameRef]:
+    """The frames of an image folder in acquisition order (natural sort of the names).
+
+    rgb layout: every file with an image suffix or an image signature is one frame.
+    pair layout: files matching ``scene.polarized_pattern`` (fringes) and
+    ``scene.unpolarized_pattern`` (disks) are paired by what the wildcards matched
+    (the file suffix may differ); an unpaired file gives a FrameRef with a None
+    partner. Hidden files are skipped. An absent or empty folder is a FrameError.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FrameError(f"{folder}: image folder not found")
+    files = [p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
+    if scene.layout == "rgb":
+        images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES or sniff_format(p)]
+        refs = [FrameRef(p.stem, p, p) for p in images]
+    else:
+        found: dict[str, dict[str, Path]] = {}
+        for role, pattern in (("fringe", scene.polarized_pattern),
+                              ("particle", scene.unpolarized_pattern)):
+            on_stem = pattern != _stem_pattern(pattern)
+            regex = _glob_regex(_stem_pattern(pattern))
+            for p in files:
+                key = _pair_key(p, regex, on_stem)
+                if key is not None:
+                    found.setdefault(key, {})[role] = p
+        refs = [FrameRef(key, roles.get("fringe"), roles.get("particle"))
+                for key, roles in found.items()]
+    if not refs:
+        what = ("image files" if scene.layout == "rgb" else
+                f"files matching {scene.polarized_pattern!r} or {scene.unpolarized_pattern!r}")
+        raise FrameError(f"{folder}: no frames (no {what})")
+    return sorted(refs, key=lambda r: natural_key(r.name))
+
+
+def _complete(data: bytes, fmt: str) -> bool:
+    """Whether a PNG/JPEG byte string ends as a whole file does (IEND chunk / EOI marker)."""
+    if fmt == "PNG":
+        return b"IEND" in data[-12:]
+    if fmt == "JPEG":
+        return data.rstrip(b"\x00").endswith(b"\xff\xd9")
+    return True  # TIFF: the decoder itself fails on missing strips
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Decode an 8/16-bit PNG, TIFF or JPEG by its content; (H, W) grey or (H, W, 3) RGB."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FrameError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    fmt = next((f for sig, f in _SIGNATURES.items() if data.startswith(sig)), None)
+    if fmt is None:
+        raise FrameError(f"{path}: not a PNG, TIFF or JPEG image (unknown content)")
+    if not _complete(data, fmt):
+        raise FrameError(f"{path}: truncated {fmt} file")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        raise FrameError(f"{path}: unreadable or truncated {fmt} file")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise FrameError(f"{path}: {image.dtype} pixels; only 8- and 16-bit images are read")
+    if image.ndim == 3:
+        if image.shape[2] not in (3, 4):
+            raise FrameError(f"{path}: {image.shape[2]} channels; expected 1, 3 or 4")
+        image = image[..., 2::-1]  # BGR(A) → RGB, alpha dropped
+    return image
+
+
+def _grey(image: np.ndarray, path: Path) -> np.ndarray:
+    """A single-channel image; an RGB image is accepted only if its channels are equal."""
+    if image.ndim == 3:
+        if not ((image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all()):
+            raise FrameError(f"{path}: colour image with 3 channels; the pair layout "
+                             "needs single-channel images")
+        image = image[..., 0]
+    return image
+
+
+def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) -> Frame:
+    """Read one frame in the scene's layout; ``shape`` (rows, cols) that it must have.
+
+    rgb: one colour image, fringes and disks in ``scene.fringe_channel`` and
+    ``scene.particle_channel``; pair: the polarized and unpolarized images.
+    Any problem is a one-line :class:`FrameError` naming the file.
+    """
+    if scene.layout == "rgb":
+        path = ref.fringe_path or ref.particle_path
+        image = read_image(path)
+        if image.ndim != 3:
+            raise FrameError(f"{path}: single-channel image; the rgb layout needs 3 channels")
+        fringe = image[..., CHANNELS.index(scene.fringe_channel)]
+        particle = image[..., CHANNELS.index(scene.particle_channel)]
+    else:
+        for have, role, pattern in ((ref.fringe_path, "polarized", scene.polarized_pattern),
+                                    (ref.particle_path, "unpolarized",
+                                     scene.unpolarized_pattern)):
+            if have is None:
+                other = ref.fringe_path or ref.particle_path
+                raise FrameError(f"{other}: missing partner: no {role} image "
+                                 f"(pattern {pattern!r}) for frame {ref.name!r}")
+        fringe = _grey(read_image(ref.fringe_path), ref.fringe_path)
+        particle = _grey(read_image(ref.particle_path), ref.particle_path)
+        if particle.shape != fringe.shape:
+            raise FrameError(f"{ref.particle_path}: size {particle.shape[1]}x{particle.shape[0]}"
+                             f" differs from its partner's {fringe.shape[1]}x{fringe.shape[0]}")
+        if particle.dtype != fringe.dtype:
+            raise FrameError(f"{ref.particle_path}: bit depth differs from its partner's")
+    path = ref.paths[0]
+    if shape is not None and tuple(fringe.shape) != tuple(shape):
+        raise FrameError(f"{path}: size {fringe.shape[1]}x{fringe.shape[0]} differs from "
+                         f"the first frame's {shape[1]}x{shape[0]}")
+    full = float(np.iinfo(fringe.dtype).max)
+    return Frame(
+        name=ref.name,
+        paths=ref.paths,
+        fringe=fringe / full,
+        particle=particle / full,
+        bit_depth=8 if fringe.dtype == np.uint8 else 16,
+        saturated=fringe == full,
+    )
+
+
+def iter_frames(folder: str | Path, scene):
+    """Yield ``(ref, Frame or FrameError)`` for each frame of a folder, in order.
+
+    A frame that cannot be read yields its error and the others go on; every frame
+    must have the size of the first frame that was read.
+    """
+    shape = None
+    for ref in list_frames(folder, scene):
+        try:
+            frame = read_frame(ref, scene, shape=shape)
+        except FrameError as exc:
+            yield ref, exc
+            continue
+        shape = shape or frame.shape
+        yield ref, frame
