@@ -6,15 +6,12 @@ Layout of a frame store (``<frame>.h5``)::
     /<table>/<column>   one 1-D dataset per column (strings as UTF-8)
     /<table>.attrs["columns"]  the column order
 
-Written to a temporary file beside the target and renamed into place, so a
-store that exists is complete.
+Written through :func:`photoforce.io.atomic_path`, so a store that exists is complete.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import h5py
@@ -22,38 +19,30 @@ import numpy as np
 import pandas as pd
 
 from photoforce import __version__
+from photoforce.io import atomic_path
 
 
 def write_store(
     path: str | Path, tables: dict[str, pd.DataFrame], meta: dict | None = None
 ) -> Path:
     """Write tables and metadata (JSON-serialisable values) to an HDF5 store, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as h5:
-            for key, value in {"photoforce_version": __version__, **(meta or {})}.items():
-                h5.attrs[key] = json.dumps(value)
-            for name, table in tables.items():
-                group = h5.create_group(name)
-                group.attrs["columns"] = json.dumps([str(c) for c in table.columns])
-                for col in table.columns:
-                    values = table[col].to_numpy()
-                    if values.dtype.kind in "OUS":
-                        group.create_dataset(
-                            str(col),
-                            data=values.astype(str).astype(object),
-                            dtype=h5py.string_dtype(),
-                        )
-                    else:
-                        group.create_dataset(str(col), data=values)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
+        for key, value in {"photoforce_version": __version__, **(meta or {})}.items():
+            h5.attrs[key] = json.dumps(value)
+        for name, table in tables.items():
+            group = h5.create_group(name)
+            group.attrs["columns"] = json.dumps([str(c) for c in table.columns])
+            for col in table.columns:
+                values = table[col].to_numpy()
+                if values.dtype.kind in "OUS":
+                    group.create_dataset(
+                        str(col),
+                        data=values.astype(str).astype(object),
+                        dtype=h5py.string_dtype(),
+                    )
+                else:
+                    group.create_dataset(str(col), data=values)
+    return Path(path)
 
 
 def read_store(path: str | Path) -> tuple[dict[str, pd.DataFrame], dict]:

@@ -31,3 +31,14 @@ def test_unreadable_store_names_the_file(tmp_path):
     bad.write_bytes(b"not hdf5")
     with pytest.raises(ValueError, match="bad.h5: not a readable photoforce store"):
         read_store(bad)
+
+
+def test_store_gets_ordinary_permissions(tmp_path):
+    import os
+
+    umask = os.umask(0o022)
+    try:
+        path = write_store(tmp_path / "f.h5", {"t": pd.DataFrame({"a": [1]})})
+    finally:
+        os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o644

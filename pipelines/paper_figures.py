@@ -1,0 +1,340 @@
+"""Reproduce Figs. 1–4 of Lois et al., PRE 80, 060303(R) (2009) from simulated packings.
+
+    python pipelines/paper_figures.py [--config pipelines/paper_figures.toml] [--out DIR]
+                                      [--n N] [--packings K] [--executor processes:2]
+
+Fig. 1  angle-averaged S(q)K(γ) against qD at two pressures, μ = 0 and μ > 0, with the
+        isotropic prediction 1/(1 + ξ²q²) (ξ fitted with K = K(γ) fixed).
+Fig. 2  S(q)K(γ) contours in the principal frame of Σ under pure shear, theory beside.
+Fig. 3  cuts along qx′ = 0 and qy′ = 0 with the pure-shear prediction; the small-q cut
+        ratio against ((γ+τ)/(γ−τ))² and 1 + 4τ/γ.
+Fig. 4  ⟨δΓ(r)δΓ(0)⟩/⟨δΓ²⟩ against r/D along the two principal axes.
+
+Every figure is a PNG in the output folder; all numbers go to ``paper_figures.json``
+(atomic writes). Rattlers are left out of S(q) (their Γ = 0 is not part of the force
+network). The default config (N = 1024, 4 packings a state) runs in a few minutes on
+a laptop; ``paper_figures_large.toml`` is the larger run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from photoforce import correlation as co
+from photoforce import stress
+from photoforce import theory as th
+from photoforce.config import ConfigError, _Reader, load_toml
+from photoforce.executor import make_executor
+from photoforce.io import atomic_write_bytes, write_json
+from photoforce.packing import PackingError, jammed_packing, shear_packing
+
+HERE = Path(__file__).resolve().parent
+
+
+def read_config(path: Path) -> dict:
+    """The run settings of a paper_figures TOML file (one-line ConfigError when wrong)."""
+    doc = load_toml(path)
+    run = _Reader(doc.get("run", {}), "run", str(path))
+    fig1 = _Reader(doc.get("fig1", {}), "fig1", str(path))
+    shear = _Reader(doc.get("shear", {}), "shear", str(path))
+    cfg = {
+        "n": run.get("n", int, 1024), "packings": run.get("packings", int, 4),
+        "seed": run.get("seed", int, 0), "c": run.get("c", float, 2.0),
+        "out": run.get("out", str, "out/paper_figures"),
+        "executor": run.get("executor", str, "serial"),
+        "pressures": fig1.get("pressures", list, [1e-2, 1e-3]),
+        "frictions": fig1.get("frictions", list, [0.0, 0.5]),
+        "shear_pressure": shear.positive("pressure", 1e-3),
+        "strain": shear.positive("strain", 1e-3),
+    }
+    for reader in (run, fig1, shear):
+        reader.no_unknown()
+    if len(cfg["pressures"]) != 2 or len(cfg["frictions"]) != 2:
+        raise run.fail("pressures", "and fig1.frictions must list two values each")
+    return cfg
+
+
+def _analyse(p) -> dict:
+    """Grain stress of one packing, rattlers dropped, with its Σ, z and box."""
+    table = stress.grain_stress(p.grains, p.contacts, box=p.box)
+    min_contacts = 3 if p.friction == 0 else 2
+    z = stress.mean_contact_number(p.grains, p.contacts, min_contacts=min_contacts)
+    kept = table[~table["rattler"].astype(bool)].reset_index(drop=True)
+    sigma = stress.stress_tensor(stress.frame_stress(kept).iloc[0])
+    return {"grains": kept[["id", "x", "y", "r", "gamma"]], "sigma": sigma, "z": z,
+            "box": p.box, "pressure": p.pressure, "friction": p.friction}
+
+
+def make_packings(job: tuple) -> dict:
+    """One packing (and its pure-shear partner when ``strain``): module level, picklable."""
+    n, pressure, friction, seed, strain = job
+    iso = jammed_packing(n, pressure, friction=friction, seed=seed)
+    out = {"iso": _analyse(iso)}
+    if strain:
+        out["shear"] = _analyse(shear_packing(iso, strain))
+    return out
+
+
+def _state(analyses: list[dict], c: float) -> dict:
+    """S(q) of each packing of one state (one mode count: the first packing's), Σ/N, z, K(γ).
+
+    The packings' cells differ by a few per cent (each relaxed under pressure
+    control, slightly rectangular), so ``factors`` are kept apart: Fig. 1 pools them
+    point by point; the shear state averages them index by index (rtol 5 %).
+    """
+    diameter = 2 * analyses[0]["grains"]["r"].mean()
+    shape = tuple(2 * int(np.ceil(length / diameter)) for length in analyses[0]["box"])
+    factors = [co.structure_factor(a["grains"], box=a["box"], shape=shape) for a in analyses]
+    n = np.mean([len(a["grains"]) for a in analyses])
+    sigma = np.mean([a["sigma"] for a in analyses], axis=0) / n
+    s1, s2 = np.linalg.eigvalsh(sigma)[::-1]
+    z = float(np.mean([a["z"] for a in analyses]))
+    zi = co.z_iso(analyses[0]["friction"])
+    gamma = float(np.mean([f.gamma for f in factors]))
+    return {"factors": factors, "sigma": sigma,
+            "gamma": float(s1 + s2), "tau": float(s1 - s2), "z": z, "z_iso": zi, "c": c,
+            "k": float(co.k_factor(gamma, z=z, z_iso=zi, c=c)), "gamma_per_grain": gamma,
+            "pressure": float(np.mean([a["pressure"] for a in analyses]))}
+
+
+def _save(fig, path: Path) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=130, bbox_inches="tight")
+    atomic_write_bytes(path, buffer.getvalue())
+    return str(path)
+
+
+def _grid_q(sf):
+    qx, qy = sf.q_frame()
+    return qx, qy, np.hypot(qx, qy)
+
+
+def figure1(states: dict, out: Path, plt) -> dict:
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    numbers = {}
+    for (pressure, friction), st in states.items():
+        factors = st["factors"]
+        q = np.concatenate([np.hypot(*_grid_q(f)[:2])[f.trusted()] for f in factors])
+        s = np.concatenate([f.s[f.trusted()] for f in factors])
+        d = float(np.mean([f.diameter for f in factors]))
+        fixed = th.fit_isotropic(q, s, k=st["k"])
+        free = th.fit_isotropic(q, s)
+        radial = co.radial_average(factors)
+        radial["s"] *= st["k"]
+        radial["s_err"] *= st["k"]
+        label = f"Γ/A={pressure:g}, μ={friction:g}"
+        line, = ax.loglog(radial["qD"], radial["s"], "o", ms=3, label=label)
+        qd = np.geomspace(radial["qD"].min(), radial["qD"].max(), 100)
+        ax.loglog(qd, 1 / (1 + (fixed["xi"] * qd / d) ** 2), "-", color=line.get_color(), lw=1)
+        small = radial["qD"] < 1.0
+        numbers[label] = {
+            "pressure_target": pressure, "pressure": st["pressure"], "friction": friction,
+            "z": st["z"], "z_iso": st["z_iso"], "gamma": st["gamma_per_grain"], "K": st["k"],
+            "xi_over_D_fixed_K": fixed["xi"] / d, "K_fit_over_K_gamma": free["k"] / st["k"],
+            "xi_over_D_free_K": free["xi"] / d,
+            "SK_mean_qD_below_1": float(np.average(radial["s"][small],
+                                                   weights=radial["count"][small])),
+            "qD": radial["qD"].tolist(), "SK": radial["s"].tolist(),
+            "SK_err": radial["s_err"].tolist(), "frames": len(factors),
+        }
+    ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
+    ax.set_xlabel("qD  (D: mean grain diameter)")
+    ax.set_ylabel("S(q) K(γ)")
+    ax.set_title(f"Fig. 1: angle-averaged S(q)K(γ), c = {next(iter(states.values()))['c']:g}\n"
+                 "lines: 1/(1+ξ²q²), ξ fitted at K = K(γ)", fontsize=9)
+    ax.legend(fontsize=8)
+    return {"png": _save(fig, out / "fig1_SK_vs_qD.png"), "states": numbers}
+
+
+def _smooth(s):
+    """3×3 mean (display only), the q = 0 hole filled from its neighbours."""
+    from scipy.ndimage import uniform_filter
+
+    filled = np.where(np.isfinite(s), s, np.nanmean(s))
+    return uniform_filter(filled, size=3, mode="nearest")
+
+
+def figure2(st: dict, fit: dict, out: Path, plt) -> dict:
+    sf = st["sf"]
+    qx, qy, _ = _grid_q(sf)
+    d = sf.diameter
+    theory = th.s_pure_shear(qx, qy, k=st["k"], gamma=st["gamma"], tau=st["tau"],
+                             xi=fit["xi"], k_prime=fit["k_prime"]) * st["k"]
+    sim = _smooth(sf.s) * st["k"]
+    lim = 2.0
+    inside = (np.abs(qx * d) <= lim) & (np.abs(qy * d) <= lim) & np.isfinite(theory)
+    span = max(np.nanmax(np.abs(theory[inside] - 1.0)), 0.05)
+    levels = np.linspace(1 - 2 * span, 1 + 2 * span, 17)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2), sharey=True)
+    for ax, values, title in ((axes[0], sim, "simulation (3×3 smoothed)"),
+                              (axes[1], theory, "pure-shear theory")):
+        cs = ax.contourf(qx * d, qy * d, values, levels=levels, extend="both", cmap="viridis")
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("qx′D (x′: dilated principal axis)")
+    axes[0].set_ylabel("qy′D (y′: compressed axis)")
+    fig.colorbar(cs, ax=axes, label="S(q)K(γ)", shrink=0.85)
+    fig.suptitle(f"Fig. 2: pure shear, τ/γ = {st['tau'] / st['gamma']:.3f}, "
+                 f"x′ at {np.degrees(sf.angle):.1f}° from +x (towards +y, image frame)",
+                 fontsize=9)
+    return {"png": _save(fig, out / "fig2_shear_contours.png")}
+
+
+def figure3(st: dict, fit: dict, out: Path, plt) -> dict:
+    sf = st["sf"]
+    d = sf.diameter
+    cut = co.cuts(sf)
+    step = min(np.diff(sf.qx[:2])[0], np.diff(sf.qy[:2])[0])
+    q_max = max(1.0 / d, 3.5 * step)  # small-q region: qD < 1, at least 3 bins a cut
+    ratio = th.small_q_cut_ratio(cut, q_max=q_max)
+    qx, qy, q = _grid_q(sf)
+    near = sf.trusted() & (q * d < 2.0)
+    grid = th.fit_pure_shear(qx[near], qy[near], sf.s[near], k=st["k"], gamma=st["gamma"],
+                             tau=st["tau"], fit_k_pm=True)
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    numbers = {}
+    for name, marker in (("qx=0", "o"), ("qy=0", "s")):
+        part = cut[cut["cut"] == name]
+        line, = ax.plot(part["qD"], part["s"] * st["k"], marker, ms=3,
+                        label=f"simulation, {name}′")
+        q = np.linspace(part["q"].min(), part["q"].max(), 100)
+        along = (0 * q, q) if name == "qx=0" else (q, 0 * q)
+        model = th.s_pure_shear(*along, k=st["k"], gamma=st["gamma"], tau=st["tau"],
+                                xi=fit["xi"], k_prime=fit["k_prime"])
+        ax.plot(q * d, model * st["k"], "-", color=line.get_color(), lw=1,
+                label=f"theory, {name}′")
+        numbers[name] = {"qD": part["qD"].tolist(), "SK": (part["s"] * st["k"]).tolist(),
+                         "SK_err": (part["s_err"] * st["k"]).tolist()}
+    ax.set_xlabel("qD  (cut width: one grid line)")
+    ax.set_ylabel("S(q) K(γ)")
+    expected = th.cut_ratio(st["gamma"], st["tau"])
+    linear = th.cut_ratio_linear(st["gamma"], st["tau"])
+    ax.set_title(f"Fig. 3: cuts; small-q S(qy′=0)/S(qx′=0): cuts {ratio['ratio']:.2f}, "
+                 f"grid fit (qD<2) {grid['ratio']:.2f}\n"
+                 f"theory ((γ+τ)/(γ−τ))² = {expected:.3f}, 1+4τ/γ = {linear:.3f}", fontsize=9)
+    ax.legend(fontsize=8)
+    numbers.update({"width": cut.attrs["width"], "width_D": cut.attrs["width"] * d,
+                    "ratio_q_max_D": q_max * d, "ratio_measured": ratio["ratio"],
+                    "ratio_grid_fit_qD_below_2": grid["ratio"],
+                    "ratio_theory": expected, "ratio_linear": linear})
+    return {"png": _save(fig, out / "fig3_cuts.png"), **numbers}
+
+
+def figure4(analyses: list[dict], st: dict, out: Path, plt) -> dict:
+    angle = st["sf"].angle
+    table = co.real_space_correlation([a["grains"] for a in analyses],
+                                      box=[a["box"] for a in analyses], angle=angle)
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    numbers = {}
+    for axis, marker, kind in (("x'", "o-", "dilated"), ("y'", "s-", "compressed")):
+        part = table[table["axis"] == axis]
+        ax.plot(part["rD"], part["c"], marker, ms=3, lw=0.8, label=f"along {axis} ({kind})")
+        numbers[axis] = {"rD": part["rD"].tolist(), "C": part["c"].tolist()}
+    ax.axhline(0, color="0.6", lw=0.8)
+    ax.set_xlabel("r/D  (strip width D, bins D/2)")
+    ax.set_ylabel("⟨δΓ(r)δΓ(0)⟩ / ⟨δΓ²⟩")
+    ax.set_title("Fig. 4: real-space pressure correlation, pure shear", fontsize=9)
+    ax.legend(fontsize=8)
+    return {"png": _save(fig, out / "fig4_real_space.png"), **numbers}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=HERE / "paper_figures.toml")
+    parser.add_argument("--out", type=Path, help="output folder (default: the config's)")
+    parser.add_argument("--n", type=int, help="grains per packing (overrides the config)")
+    parser.add_argument("--packings", type=int, help="packings per state (overrides)")
+    parser.add_argument("--executor", help="serial | processes[:k] | dask://host:port")
+    args = parser.parse_args(argv)
+    cfg = read_config(args.config)
+    for key in ("n", "packings", "executor"):
+        if getattr(args, key) is not None:
+            cfg[key] = getattr(args, key)
+    out = args.out or Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    start = time.perf_counter()
+    jobs = []
+    for pressure in cfg["pressures"]:
+        for friction in cfg["frictions"]:
+            for k in range(cfg["packings"]):
+                strain = cfg["strain"] if (friction == 0 and pressure == cfg["shear_pressure"]) \
+                    else 0.0
+                jobs.append((cfg["n"], float(pressure), float(friction), cfg["seed"] + k, strain))
+    if not any(job[4] for job in jobs):
+        jobs += [(cfg["n"], cfg["shear_pressure"], 0.0, cfg["seed"] + k, cfg["strain"])
+                 for k in range(cfg["packings"])]
+    with make_executor(cfg["executor"]) as executor:
+        results = executor.map(make_packings, jobs)
+    t_packings = time.perf_counter() - start
+
+    states, shear = {}, []
+    for job, result in zip(jobs, results, strict=True):
+        key = (job[1], job[2])
+        if key[0] in cfg["pressures"] and key[1] in cfg["frictions"]:
+            states.setdefault(key, []).append(result["iso"])
+        if "shear" in result:
+            shear.append(result["shear"])
+    analysed = {}
+    for key, analyses in states.items():
+        analysed[key] = _state(analyses, cfg["c"])
+    st = _state(shear, cfg["c"])
+    st["sf"] = co.to_principal(co.average_frames(st["factors"], rtol=0.05), st["sigma"])
+    qx, qy, q = _grid_q(st["sf"])
+    mask = st["sf"].trusted()
+    fit = th.fit_pure_shear(qx[mask], qy[mask], st["sf"].s[mask], k=st["k"], gamma=st["gamma"],
+                            tau=st["tau"])
+    fit_kp = th.fit_pure_shear(qx[mask], qy[mask], st["sf"].s[mask], k=st["k"],
+                               gamma=st["gamma"], tau=st["tau"], fit_k_prime=True)
+
+    result = {
+        "config": {**cfg, "config_file": str(args.config)},
+        "fig1": figure1(analysed, out, plt),
+        "shear_state": {"pressure": st["pressure"], "strain": cfg["strain"], "z": st["z"],
+                        "gamma": st["gamma"], "tau": st["tau"],
+                        "tau_over_gamma": st["tau"] / st["gamma"], "K": st["k"],
+                        "principal_angle_deg": float(np.degrees(st["sf"].angle)),
+                        "xi_over_D": fit["xi"] / st["sf"].diameter,
+                        "k_prime_default": fit["k_prime"],
+                        "xi_over_D_with_k_prime": fit_kp["xi"] / st["sf"].diameter,
+                        "k_prime_fitted": fit_kp["k_prime"], "frames": st["sf"].n_frames},
+        "fig2": figure2(st, fit, out, plt),
+        "fig3": figure3(st, fit, out, plt),
+        "fig4": figure4(shear, st, out, plt),
+        "seconds": {"packings": t_packings, "total": time.perf_counter() - start},
+    }
+    plt.close("all")
+    write_json(out / "paper_figures.json", result)
+    print(f"packings: {len(jobs)} in {t_packings:.0f} s; total {result['seconds']['total']:.0f} s")
+    for label, numbers in result["fig1"]["states"].items():
+        print(f"Fig. 1 {label}: z = {numbers['z']:.2f}, <SK>(qD<1) = "
+              f"{numbers['SK_mean_qD_below_1']:.2f}, "
+              f"K_fit/K(γ) = {numbers['K_fit_over_K_gamma']:.2f}, "
+              f"ξ/D = {numbers['xi_over_D_fixed_K']:.2f}")
+    f3 = result["fig3"]
+    print(f"shear: τ/γ = {result['shear_state']['tau_over_gamma']:.3f}; cut ratio measured "
+          f"{f3['ratio_measured']:.2f} (cuts), {f3['ratio_grid_fit_qD_below_2']:.2f} (grid fit), "
+          f"((γ+τ)/(γ−τ))² = {f3['ratio_theory']:.3f}, "
+          f"1+4τ/γ = {f3['ratio_linear']:.3f}")
+    print(f"wrote {out}/fig1..4 PNGs and paper_figures.json")
+    return result
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ConfigError, PackingError) as exc:
+        sys.exit(f"paper_figures: {exc}")

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from photoforce import correlation as co
+from photoforce import theory as th
+
+GAMMA, TAU = 1.0, 0.3
+
+
+def test_pure_shear_reduces_to_isotropic_and_has_the_cut_limits():
+    q = np.linspace(0.05, 3, 40)
+    iso = th.s_isotropic(q, k=2.0, xi=1.5)
+    np.testing.assert_allclose(th.s_pure_shear(q * 0.6, q * 0.8, k=2.0, gamma=GAMMA, tau=0.0,
+                                               xi=1.5), iso, rtol=1e-12)
+    along_x = th.s_pure_shear(q, 0 * q, k=2.0, gamma=GAMMA, tau=TAU, xi=1.5)
+    along_y = th.s_pure_shear(0 * q, q, k=2.0, gamma=GAMMA, tau=TAU, xi=1.5)
+    k_plus, k_minus = 2.0 / (GAMMA + TAU) ** 2, 2.0 / (GAMMA - TAU) ** 2
+    np.testing.assert_allclose(along_x, 1 / (k_plus + 2.0 * 1.5 ** 2 * q ** 2), rtol=1e-12)
+    np.testing.assert_allclose(along_y, 1 / (k_minus + 2.0 * 1.5 ** 2 * q ** 2), rtol=1e-12)
+    assert along_x[0] / along_y[0] == pytest.approx(th.cut_ratio(GAMMA, TAU), rel=0.02)
+    assert th.cut_ratio(GAMMA, TAU) == pytest.approx((1.3 / 0.7) ** 2)
+    assert th.cut_ratio_linear(GAMMA, TAU) == pytest.approx(2.2)
+    assert th.cut_ratio(1.0, 1e-3) == pytest.approx(th.cut_ratio_linear(1.0, 1e-3), rel=1e-5)
+    with pytest.raises(ValueError, match="tau < gamma"):
+        th.s_pure_shear(q, q, k=1.0, gamma=1.0, tau=1.0, xi=1.0)
+
+
+def test_airy_field_gamma_is_the_laplacian_of_psi():
+    f = th.airy_field((64, 64), spacing=0.5, seed=3, mean=2.0,
+                      spectrum=lambda qx, qy: np.exp(-16.0 * (qx ** 2 + qy ** 2)))
+    psi = f["psi"].to_numpy().reshape(64, 64)
+    lap = sum(np.roll(psi, s, axis=a) for s in (1, -1) for a in (0, 1)) - 4 * psi
+    gamma = f["gamma"].to_numpy().reshape(64, 64) - 2.0
+    # smooth field (|q| a ≲ 0.3): the 5-point Laplacian agrees to O((q a)²)
+    assert np.abs(lap / 0.25 - gamma).max() < 0.02 * np.abs(gamma).max()
+    assert f["gamma"].mean() == pytest.approx(2.0)
+
+
+def test_isotropic_airy_fields_give_back_k_and_xi():
+    k, xi, n = 2.0, 1.0, 256
+    spectrum = lambda qx, qy: th.s_isotropic(np.hypot(qx, qy), k=k, xi=xi)  # noqa: E731
+    frames = [co.structure_factor(th.airy_field((n, n), spacing=1.0, spectrum=spectrum,
+                                                seed=s, mean=5.0), box=(n, n), shape=(n, n))
+              for s in (11, 12)]
+    sf = co.average_frames(frames)
+    qx, qy = sf.q_frame()
+    fit = th.fit_isotropic(np.hypot(qx, qy), sf.s)
+    assert fit["k"] == pytest.approx(k, rel=0.05)
+    assert fit["xi"] == pytest.approx(xi, rel=0.10)
+    assert th.fit_isotropic(np.hypot(qx, qy), sf.s, k=k)["xi"] == pytest.approx(xi, rel=0.10)
+
+
+def test_pure_shear_airy_fields_give_back_the_small_q_cut_ratio():
+    # 3000 independent 16×16 fields at the same lattice points: one batched NUFFT
+    n, frames, k, xi = 16, 3000, 1.0, 0.5
+    f = th.airy_field((n, n), spacing=1.0, seed=5, frames=frames,
+                      spectrum=lambda qx, qy: th.s_pure_shear(qx, qy, k=k, gamma=GAMMA,
+                                                              tau=TAU, xi=xi))
+    one = f[f["frame"] == 0]
+    values = f["gamma"].to_numpy().reshape(frames, -1)
+    fourier = co.fourier_sum(one["x"].to_numpy(), one["y"].to_numpy(),
+                             values - values.mean(axis=1, keepdims=True),
+                             lengths=(n, n), shape=(n, n))
+    s = np.mean(np.abs(fourier) ** 2, axis=0) / (n * n)
+    s[n // 2, n // 2] = np.nan
+    q = 2 * np.pi * co.mode_numbers(n) / n
+    sf = co.StructureFactor(qx=q, qy=q, s=s, n_grains=n * n, n_frames=frames, gamma=GAMMA,
+                            diameter=1.0)
+    measured = th.small_q_cut_ratio(co.cuts(sf), q_max=np.pi)
+    assert measured["ratio"] == pytest.approx(th.cut_ratio(GAMMA, TAU), rel=0.05)
+    assert abs(measured["ratio"] - th.cut_ratio_linear(GAMMA, TAU)) > 0.5
+    # ξ and K′ from the whole grid
+    qx, qy = sf.q_frame()
+    fit = th.fit_pure_shear(qx, qy, s, k=k, gamma=GAMMA, tau=TAU, fit_k_prime=True)
+    assert fit["xi"] == pytest.approx(xi, rel=0.05)
+    assert fit["k_prime"] == pytest.approx(k / ((GAMMA + TAU) * (GAMMA - TAU)), rel=0.05)
+    grid = th.fit_pure_shear(qx, qy, s, k=k, gamma=GAMMA, tau=TAU, fit_k_pm=True)
+    assert grid["ratio"] == pytest.approx(th.cut_ratio(GAMMA, TAU), rel=0.02)
+
+
+def test_fits_refuse_too_few_points():
+    with pytest.raises(ValueError, match="finite S"):
+        th.fit_isotropic(np.array([1.0, 2.0, np.nan]), np.array([1.0, 0.5, 0.2]))
+    sf = co.StructureFactor(qx=np.array([-1.0, 0.0]), qy=np.array([-1.0, 0.0]),
+                            s=np.array([[1.0, 1.0], [1.0, np.nan]]), n_grains=4, n_frames=1,
+                            gamma=1.0, diameter=1.0)
+    with pytest.raises(ValueError, match="need at least 2"):
+        th.small_q_cut_ratio(co.cuts(sf), q_max=5.0)
