@@ -52,21 +52,26 @@ def make(out: Path) -> list[Path]:
     states = [packing]
     for _ in range(2):
         states.append(shear_packing(states[-1], 5e-4))
-    paths = [atomic_write_text(out / "scene.toml", SCENE.to_toml())]
-    for k, state in enumerate(states, start=1):
-        grains, contacts, info = packing_to_scene(
+    scenes = [
+        packing_to_scene(
             state,
             radius_px_small=RADIUS_PX_SMALL,
             meters_per_pixel=SCENE.meters_per_pixel,
             fringe_value=SCENE.fringe_value,
             mean_fringes=1.5,
         )
+        for state in states
+    ]
+    # One camera, one image size for the whole run: the largest box plus its margin.
+    shape = (max(s[2]["height_px"] for s in scenes), max(s[2]["width_px"] for s in scenes))
+    paths = [atomic_write_text(out / "scene.toml", SCENE.to_toml())]
+    for k, (grains, contacts, info) in enumerate(scenes, start=1):
         grains["size_class"] = grains["size_class"].astype(str)
         frame = render_frame(
             grains,
             contacts,
             SCENE,
-            (info["height_px"], info["width_px"]),
+            shape,
             CAMERA,
             seed=k,
             walls_px=info["walls_px"],
