@@ -1,0 +1,998 @@
+"""Inverse problem: contact forces from the fringe image (DESIGN.md §4).
+
+Per grain, a bounded Levenberg–Marquardt fit of the vector of pixel residuals
+(model − image) with the analytic Jacobian of :mod:`photoforce.photoelastic`:
+
+- **Model.** Pixels inside the disk minus a rim band and small discs around the
+  contact points (the Flamant field is singular there). The light of a pixel is
+  the polariscope intensity averaged over the renderer's ``oversample²``
+  sub-pixel grid (:func:`photoforce.synth.render_light`), then the camera's
+  optics ``background + gain · blur(light)`` (:class:`photoforce.camera.Camera`,
+  the same Gaussian blur). The design matrices A, B (a = Aθ, b = Bθ) are built
+  once per grain; one evaluation is two matrix products, a sparse sub-pixel
+  average and a blur of the Jacobian columns.
+- **Unknowns.** θ = (f_n, f_t) per contact (N), or f_n alone for a frictionless
+  scene; bounds f_n ≥ 0 and |f_t| ≤ μ f_n, kept by projecting each step onto
+  the friction cone. Gain and background are fitted per grain or fixed
+  (calibrated); :func:`solve_frame` calibrates them once per frame on the grains
+  with the most fringes (at low fringe order gain and force are degenerate).
+- **Balance.** Force and torque balance of the grain as soft residual rows,
+  weight ``balance_weight·√n_pixels / f_1`` (f_1: the force of one fringe at the
+  grain's diameter; ``balance_weight`` in fractions of full scale).
+- **Start.** G² (mean squared image gradient) near each contact, read against a
+  table computed from this same model for a diametrically loaded disk of the
+  grain's radius (cached). G² rises, peaks and falls with force (blur, pixels),
+  so each contact has a rising- and a falling-branch reading; from each branch a
+  per-contact fringe-order search (each magnitude scanned on the pixels nearest
+  its contact, Gauss–Seidel, loads balanced) gives a start; short LM runs from
+  those and from the minima of a scale scan, the best continued. If the RMS
+  misfit stays above ``misfit``·gain (a wrong fringe branch), rounds of random
+  starts follow; in :func:`solve_frame`, grains still misfit restart from their
+  neighbours' reconciled forces. Search and screening use the pixel-centre model,
+  the final LM the full sub-pixel one.
+- **Report.** RMS residual, converged flag, condition number of the weighted
+  Jacobian, standard errors from the Gauss–Newton covariance (noise variance
+  from the residual). Grains with one contact, cut by the image border (or
+  flagged ``edge``), saturated or with too few pixels get no forces (NaN) and a
+  flag saying why; so do fits that do not reproduce the image (``poor_fit``:
+  their numbers are kept as ``f_n_fit`` for inspection, never as forces).
+
+:func:`solve_frame` then enforces reciprocity over the whole contact network by a
+sparse covariance-weighted least-squares step: unknowns one (f_n, f_t) per
+contact (both directed rows carry the same values in :mod:`photoforce.tables`'
+convention), each solved grain contributing the quadratic model of its pixel
+misfit (its Gauss–Newton information and gradient) and its balance rows. Wall
+contacts are seen from one side only. Grains run through one
+:class:`~photoforce.executor.Executor` (serial, processes, dask) with identical
+results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from photoforce import photoelastic as pe
+from photoforce.camera import gaussian_blur
+from photoforce.config import Scene
+from photoforce.executor import Executor, make_executor
+from photoforce.tables import WALL, check_contacts, check_grains, force_vectors
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Choices of the per-grain fit; :data:`PRESETS` holds the named trade-offs.
+
+    oversample: sub-pixel samples per axis of the model (the renderer uses 2; the
+    search and screening use 1, the final LM polish this);
+    stride: keep every ``stride``-th pixel row and column; max_pixels: raise the
+    stride until at most this many pixels are fitted; max_iter: LM iterations per
+    start; restarts: LM runs from the best local minima of the fringe-order scan;
+    scan: scale levels in that scan, over ``scan_range`` × the G² start;
+    rim_px: rim band excluded (px); contact_px, contact_frac: excluded disc around
+    each contact point, radius max(contact_px, contact_frac·r) (px);
+    balance_weight: weight of the balance rows (fractions of full scale per f_1,
+    times √n); ftol: relative cost decrease that ends a run; max_saturated:
+    largest fraction of saturated pixels still fitted (they are left out);
+    min_pixels: fewest pixels a grain needs; max_cond: condition number above
+    which a fit is flagged ``ill_conditioned`` (forces kept, with their errors);
+    network_rounds: rounds in which :func:`solve_frame` refits poor_fit grains from
+    their neighbours' reconciled forces.
+    """
+
+    oversample: int = 2
+    stride: int = 1
+    max_pixels: int = 6000
+    max_iter: int = 30
+    restarts: int = 2
+    screen_iter: int = 6
+    misfit: float = 0.06
+    escalations: int = 2
+    candidates: int = 48
+    scan: int = 20
+    sweeps: int = 1
+    tangent_levels: int = 0
+    rim_px: float = 1.5
+    contact_px: float = 3.0
+    contact_frac: float = 0.1
+    balance_weight: float = 0.02
+    ftol: float = 1e-7
+    max_saturated: float = 0.25
+    min_pixels: int = 20
+    max_cond: float = 1e6
+    network_rounds: int = 2
+
+
+PRESETS = {
+    "fast": SolveOptions(oversample=1, stride=2, max_pixels=1500, max_iter=15, restarts=1,
+                         scan=12, sweeps=1, escalations=1, candidates=24),
+    "balanced": SolveOptions(),
+    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, sweeps=2,
+                             escalations=6, candidates=96, ftol=1e-12),
+}
+
+
+def solve_options(preset: str | SolveOptions | Scene = "balanced", **changes) -> SolveOptions:
+    """The options of a preset name (or a scene's ``preset``), with keyword changes."""
+    if isinstance(preset, Scene):
+        preset = preset.preset
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+        preset = PRESETS[preset]
+    return dataclasses.replace(preset, **changes)
+
+
+def balance_matrix(beta, frictionless: bool = False) -> np.ndarray:
+    """Rows (ΣFx, ΣFy, Σf_t) (N) of a grain's contact forces as a linear map of θ.
+
+    θ = (f_n,0, f_t,0, …) (or f_n only when ``frictionless``, then two rows);
+    the torque row is the torque divided by the radius.
+    """
+    beta = np.atleast_1d(np.asarray(beta, dtype=float))
+    c, s = np.cos(beta), np.sin(beta)
+    if frictionless:
+        return np.vstack((-c, -s))
+    m = np.zeros((3, 2 * beta.size))
+    m[0, 0::2], m[0, 1::2] = -c, -s
+    m[1, 0::2], m[1, 1::2] = -s, c
+    m[2, 1::2] = 1.0
+    return m
+
+
+def _blur_half_width(blur_px: float) -> int:
+    """Half width (px) of :func:`photoforce.camera.gaussian_blur`'s kernel."""
+    return int(np.ceil(3.5 * blur_px)) if blur_px > 0 else 0
+
+
+class GrainModel:
+    """The camera-model image of one grain at its fitted pixels, as a function of θ.
+
+    ``shape``: the patch (H, W); ``cx, cy, r_px``: disk in patch pixel coordinates
+    (pixel centres at integers); ``beta`` (rad); ``sample``: bool (H, W) of the
+    fitted pixels; ``frictionless``: θ holds f_n only. :meth:`light` returns
+    ``outside + blur(light − outside)`` at the fitted pixels (I0 = 1) and, if
+    asked, its Jacobian (1/N).
+    """
+
+    def __init__(self, shape, cx, cy, r_px, beta, sample, *, scene: Scene, oversample: int,
+                 frictionless: bool):
+        self.shape = shape
+        self.oversample = oversample
+        self.blur_px = scene.blur_px
+        self.fringe_value = scene.fringe_value
+        self.polariscope = scene.polariscope
+        self.outside = 0.0 if scene.polariscope == "dark" else 1.0
+        width = _blur_half_width(scene.blur_px)
+        h, w = shape
+        rows, cols = np.mgrid[0:h, 0:w]
+        touched = np.hypot(rows - cy, cols - cx) < r_px + 0.5
+        if width:
+            kernel = np.ones((2 * width + 1, 2 * width + 1), np.uint8)
+            support = cv2.dilate(sample.astype(np.uint8), kernel).astype(bool) & touched
+        else:
+            support = sample
+        self.sample_idx = np.flatnonzero(sample)
+        light_idx = np.flatnonzero(support)
+        off = (np.arange(oversample) + 0.5) / oversample - 0.5
+        lr, lc = np.divmod(light_idx, w)
+        # The blur runs on the support's bounding box plus the kernel's width of zeros.
+        sr, sc = np.divmod(self.sample_idx, w)
+        r0, c0 = max(lr.min() - width, 0), max(lc.min() - width, 0)
+        self._crop = (min(lr.max() + width + 1, h) - r0, min(lc.max() + width + 1, w) - c0)
+        self._light = (lr - r0) * self._crop[1] + (lc - c0)
+        self._sample = (sr - r0) * self._crop[1] + (sc - c0)
+        sx = np.broadcast_to((lc - cx)[:, None, None] + off[None, None, :],
+                             (lr.size, oversample, oversample))
+        sy = np.broadcast_to((lr - cy)[:, None, None] + off[None, :, None],
+                             (lr.size, oversample, oversample))
+        inside = sx**2 + sy**2 < r_px**2
+        owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
+        mpp = scene.meters_per_pixel
+        a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
+        if frictionless:
+            a, b = a[:, 0::2], b[:, 0::2]
+        self.a, self.b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+        n_in = owner.size
+        self.average = sp.csr_matrix(
+            (np.full(n_in, 1.0 / oversample**2), (owner, np.arange(n_in))), shape=(lr.size, n_in)
+        )
+        self.fraction = np.asarray(self.average.sum(axis=1)).ravel()
+
+    def _blur(self, values: np.ndarray) -> np.ndarray:
+        """Blur light-pixel values (n_light, C) on the patch, return them at the samples."""
+        if not self.blur_px:
+            return values
+        h, w = self._crop
+        patch = np.zeros((h * w, values.shape[1]))
+        patch[self._light] = values
+        out = gaussian_blur(patch.reshape(h, w, -1), self.blur_px).reshape(h * w, -1)
+        return out[self._sample]
+
+    def order(self, theta: np.ndarray) -> np.ndarray:
+        """Fringe order at the model's sub-pixel samples."""
+        return np.hypot(self.a @ theta, 2.0 * (self.b @ theta)) / self.fringe_value
+
+    def light(self, theta: np.ndarray, jac: bool = True):
+        """(light (n,), J (n, m) or None) at the fitted pixels for forces θ (N)."""
+        if jac:
+            value, jacobian = pe.intensity_jacobian(
+                self.a, self.b, theta, self.fringe_value, self.polariscope
+            )
+            stacked = np.column_stack((value, jacobian))
+        else:
+            stacked = pe.intensity_from_order(self.order(theta), self.polariscope)[:, None]
+        pixels = self.average @ stacked
+        pixels[:, 0] -= self.outside * self.fraction
+        out = self._blur(pixels)
+        return self.outside + out[:, 0], (out[:, 1:] if jac else None)
+
+    def light_many(self, thetas: np.ndarray) -> np.ndarray:
+        """Light at the fitted pixels (n, L) for L parameter vectors, columns of (m, L)."""
+        order = np.hypot(self.a @ thetas, 2.0 * (self.b @ thetas)) / self.fringe_value
+        pixels = self.average @ pe.intensity_from_order(order, self.polariscope)
+        pixels -= self.outside * self.fraction[:, None]
+        out = np.concatenate([self._blur(pixels[:, i:i + 128])
+                              for i in range(0, pixels.shape[1], 128)], axis=1)
+        return self.outside + out
+
+
+@dataclass
+class GrainFit:
+    """One grain's fit. Forces in N (NaN when not solved, with ``flag`` saying why).
+
+    theta, information, gradient, balance_rows: the quadratic model of the pixel
+    misfit at θ (Gauss–Newton information and gradient over σ², nuisance gain and
+    background profiled out) and the weighted balance rows over σ, which
+    :func:`reconcile` combines across the network.
+    """
+
+    f_n: np.ndarray
+    f_t: np.ndarray
+    f_n_err: np.ndarray
+    f_t_err: np.ndarray
+    residual: float = np.nan
+    converged: bool = False
+    cond: float = np.nan
+    flag: str = ""
+    gain: float = np.nan
+    background: float = np.nan
+    n_pixels: int = 0
+    cost: float = np.nan
+    theta: np.ndarray | None = None
+    information: np.ndarray | None = None
+    gradient: np.ndarray | None = None
+    balance_rows: np.ndarray | None = None
+    model: np.ndarray | None = field(default=None, repr=False)
+    window: tuple[int, int, int, int] | None = None
+
+    @property
+    def solved(self) -> bool:
+        """Forces fitted and trusted: not unsolvable, and the model reproduces the image."""
+        return self.theta is not None and "poor_fit" not in self.flag
+
+
+def _unsolved(k: int, flag: str, n_pixels: int = 0, window=None) -> GrainFit:
+    nan = np.full(k, np.nan)
+    return GrainFit(nan, nan.copy(), nan.copy(), nan.copy(), flag=flag, n_pixels=n_pixels,
+                    window=window)
+
+
+def _window(cx, cy, r, margin, shape):
+    """Patch (r0, r1, c0, c1) covering the disk plus ``margin`` px, and whether it is clipped."""
+    h, w = shape
+    r0, r1 = int(np.floor(cy - r - margin)), int(np.ceil(cy + r + margin)) + 1
+    c0, c1 = int(np.floor(cx - r - margin)), int(np.ceil(cx + r + margin)) + 1
+    clipped = r0 < 0 or c0 < 0 or r1 > h or c1 > w
+    return (max(r0, 0), min(r1, h), max(c0, 0), min(c1, w)), clipped
+
+
+def _sample_mask(shape, cx, cy, r, beta, opts: SolveOptions, excluded=None):
+    """Fitted pixels: inside r − rim, outside the contact discs, on the stride grid."""
+    h, w = shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    mask = np.hypot(rows - cy, cols - cx) < r - opts.rim_px
+    radius = max(opts.contact_px, opts.contact_frac * r)
+    for bk in np.atleast_1d(beta):
+        px, py = cx + r * np.cos(bk), cy + r * np.sin(bk)
+        mask &= np.hypot(rows - py, cols - px) > radius
+    if excluded is not None:
+        mask &= ~excluded
+    stride = max(opts.stride, 1)
+    while True:
+        grid = mask & (rows % stride == 0) & (cols % stride == 0)
+        if grid.sum() <= opts.max_pixels:
+            return grid
+        stride += 1
+
+
+def _contact_g2(patch, cx, cy, r, beta, opts: SolveOptions) -> np.ndarray:
+    """Mean squared gradient (per px²) of ``patch`` in a band around each contact point."""
+    gy, gx = np.gradient(np.asarray(patch, dtype=float))
+    g2 = gx**2 + gy**2
+    h, w = patch.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    interior = np.hypot(rows - cy, cols - cx) < r - opts.rim_px - 1.0
+    inner = max(opts.contact_px + 1.0, 0.15 * r)
+    out = np.zeros(len(beta))
+    for k, bk in enumerate(beta):
+        d = np.hypot(rows - (cy + r * np.sin(bk)), cols - (cx + r * np.cos(bk)))
+        region = interior & (d > inner) & (d < 0.6 * r)
+        out[k] = g2[region].mean() if region.any() else 0.0
+    return out
+
+
+@lru_cache(maxsize=64)
+def _g2_table(r_px: float, blur_px: float, polariscope: str, opts: SolveOptions):
+    """(fringes, G²) of a diametrically loaded disk of radius ``r_px`` seen by this model.
+
+    Cached per radius (rounded by the caller); G² for gain 1, fringes = centre order
+    (independent of the scale and fringe value, which only set the force unit).
+    """
+    scene = Scene(meters_per_pixel=1.0, fringe_value=1.0, size_classes=(),
+                  blur_px=blur_px, polariscope=polariscope)
+    margin = _blur_half_width(scene.blur_px) + 2
+    size = int(2 * np.ceil(r_px + margin)) + 1
+    c = (size - 1) / 2.0
+    beta = np.array([0.0, np.pi])
+    sample = np.hypot(*np.mgrid[0:size, 0:size] - c) < r_px - opts.rim_px
+    model = GrainModel((size, size), c, c, r_px, beta, sample, scene=scene,
+                       oversample=opts.oversample, frictionless=True)
+    diameter = 2 * r_px * scene.meters_per_pixel
+    fringes = np.geomspace(0.02, 30.0, 80)
+    g2 = np.empty_like(fringes)
+    patch = np.zeros(size * size)
+    for k, n in enumerate(fringes):
+        f = pe.force_from_fringes(n, diameter, scene.fringe_value)
+        patch[model.sample_idx] = model.light(np.array([f, f]), jac=False)[0]
+        g2[k] = _contact_g2(patch.reshape(size, size), c, c, r_px, beta[:1], opts)[0]
+    return fringes, g2
+
+
+def _project(theta: np.ndarray, mu: float, frictionless: bool) -> np.ndarray:
+    """Onto f_n ≥ 0, |f_t| ≤ μ f_n (Euclidean projection onto each contact's cone)."""
+    if frictionless:
+        return np.maximum(theta, 0.0)
+    n, t = theta[0::2].copy(), theta[1::2].copy()
+    out = (np.abs(t) > mu * n) & (mu * np.abs(t) > -n)
+    s = (n[out] + mu * np.abs(t[out])) / (1.0 + mu * mu)
+    n[out], t[out] = s, mu * s * np.sign(t[out])
+    dead = mu * np.abs(t) <= -n
+    n[dead], t[dead] = 0.0, 0.0
+    theta = np.empty_like(theta)
+    theta[0::2], theta[1::2] = n, t
+    return theta
+
+
+def _linear_scale(light, data):
+    """Least-squares (gain, background) of data ≈ background + gain·light."""
+    design = np.column_stack((light, np.ones_like(light)))
+    (gain, background), *_ = np.linalg.lstsq(design, data, rcond=None)
+    return max(gain, 1e-6), background
+
+
+class _Problem:
+    """Residual vector and Jacobian of one grain: pixel rows, then balance rows."""
+
+    def __init__(self, model, data, balance, fixed_scale):
+        self.model, self.data, self.balance = model, data, balance
+        self.fixed = fixed_scale  # (gain, background) or None (fitted)
+        self.m = balance.shape[1]
+
+    def scale(self, p):
+        return self.fixed if self.fixed is not None else (p[self.m], p[self.m + 1])
+
+    def __call__(self, p, jac=True):
+        theta = p[: self.m]
+        gain, background = self.scale(p)
+        light, j_light = self.model.light(theta, jac)
+        r = np.concatenate((background + gain * light - self.data, self.balance @ theta))
+        if not jac:
+            return r, None
+        n = self.data.size
+        cols = self.m + (0 if self.fixed is not None else 2)
+        j = np.zeros((r.size, cols))
+        j[:n, : self.m] = gain * j_light
+        j[n:, : self.m] = self.balance
+        if self.fixed is None:
+            j[:n, self.m] = light
+            j[:n, self.m + 1] = 1.0
+        return r, j
+
+
+def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
+    """Bounded LM (steps projected onto the friction cone); returns (p, cost, r, J, converged)."""
+    m = problem.m
+
+    def project(q):
+        q = q.copy()
+        q[:m] = _project(q[:m], mu, frictionless)
+        return q
+
+    p = project(p)
+    r, j = problem(p)
+    cost = r @ r
+    lam = 1e-3
+    for _ in range(max_iter):
+        grad = j.T @ r
+        hess = j.T @ j
+        diag = np.maximum(np.diag(hess), 1e-12 * max(np.diag(hess).max(), 1e-300))
+        while True:
+            try:
+                step = np.linalg.solve(hess + lam * np.diag(diag), -grad)
+            except np.linalg.LinAlgError:
+                step = np.zeros_like(p)
+            trial = project(p + step)
+            r_new, j_new = problem(trial)
+            cost_new = r_new @ r_new
+            if cost_new < cost:
+                lam = max(lam / 3.0, 1e-10)
+                break
+            lam *= 4.0
+            if lam > 1e10:
+                return p, cost, r, j, True
+        decrease = cost - cost_new
+        p, r, j, cost = trial, r_new, j_new, cost_new
+        if decrease <= ftol * cost:
+            return p, cost, r, j, True
+    return p, cost, r, j, False
+
+
+def _g2_branches(patch, cx, cy, r_px, beta, scene, opts, gain) -> np.ndarray:
+    """Per contact, the fringe orders (K, 2) that its G² means on the rising and falling branch.
+
+    The modelled G² of a contact region rises with force, peaks (fringes as dense as
+    the pixels and the blur allow) and falls: one G² value has two readings.
+    """
+    fringes, table = _g2_table(float(np.round(r_px)), scene.blur_px, scene.polariscope, opts)
+    g2 = _contact_g2(patch, cx, cy, r_px, beta, opts) / gain**2
+    peak = int(np.argmax(table))
+    rising = np.interp(g2, table[: peak + 1], fringes[: peak + 1])
+    below = table[None, peak:] <= g2[:, None]
+    falling = np.where(below.any(axis=1), fringes[peak:][np.argmax(below, axis=1)],
+                       fringes[-1])
+    return np.column_stack((rising, falling))
+
+
+def _balanced(theta, beta, mu, frictionless):
+    """The load nearest to θ that balances force and torque, projected onto the cone."""
+    bal = balance_matrix(beta, frictionless)
+    theta = theta - bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
+    return _project(theta, mu, frictionless)
+
+
+def _descend(problem, starts, levels, fixed, scene, frictionless, opts):
+    """Short LM runs from every start, then the best one continued to convergence."""
+    runs = [_levenberg_marquardt(problem, s if fixed else np.concatenate((s, levels)),
+                                 scene.friction, frictionless,
+                                 opts.screen_iter if len(starts) > 1 else opts.max_iter,
+                                 opts.ftol) for s in starts]
+    best = min(runs, key=lambda run: run[1])
+    if not best[4]:
+        best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
+                                    opts.max_iter, opts.ftol)
+    return best
+
+
+def _fringe_search(model, data, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
+    """G² starts and fringe-order search; returns the searched starts θ (N), best first.
+
+    The G² of each contact gives two candidate fringe orders (:func:`_g2_branches`).
+    From all contacts on the rising and, separately, on the falling branch, each
+    contact's magnitude is scanned over ``opts.scan`` levels within ±40 % of both
+    of its candidates, the others held, scoring the fitted pixels nearest that
+    contact (a model of those pixels only); ``opts.sweeps`` Gauss–Seidel sweeps,
+    f_t from the balance after each.
+    """
+    gain, background = levels
+    branches = _g2_branches(patch, cx, cy, r_px, beta, scene, opts, gain)
+    h, w = model.shape
+    diameter = 2 * r_px * scene.meters_per_pixel
+
+    def load(fringes):
+        f_n = pe.force_from_fringes(fringes, diameter, scene.fringe_value)
+        return _balanced(f_n if frictionless else pe.pack_forces(f_n, 0.0), beta,
+                         scene.friction, frictionless)
+
+    rows, cols = np.divmod(model.sample_idx, w)
+    dist = np.stack([np.hypot(rows - (cy + r_px * np.sin(b)), cols - (cx + r_px * np.cos(b)))
+                     for b in beta])
+    nearest = np.where(dist.min(axis=0) < 0.45 * r_px, dist.argmin(axis=0), -1)
+    steps = np.geomspace(0.6, 1.0 / 0.6, max(opts.scan // 2, 2))
+    out = [_sweep(load(branches[:, b]), branches, steps, model, data, nearest, cx, cy, r_px,
+                  beta, scene, opts, levels, frictionless) for b in (0, 1)]
+    light = model.light_many(np.column_stack(out))
+    cost = ((background + gain * light - data[:, None]) ** 2).sum(axis=0)
+    return [out[i] for i in np.argsort(cost)]
+
+
+def _sweep(theta, branches, steps, model, data, nearest, cx, cy, r_px, beta, scene, opts,
+           levels, frictionless):
+    """Gauss–Seidel sweeps of per-contact magnitude scans (see :func:`_fringe_search`)."""
+    gain, background = levels
+    h, w = model.shape
+    d = 1 if frictionless else 2
+    diameter = 2 * r_px * scene.meters_per_pixel
+    subs = []
+    for c in range(beta.size):
+        region = nearest == c
+        mask = np.zeros(h * w, bool)
+        mask[model.sample_idx[region]] = True
+        subs.append(None if region.sum() < 4 else GrainModel(
+            model.shape, cx, cy, r_px, beta, mask.reshape(h, w), scene=scene,
+            oversample=model.oversample, frictionless=frictionless))
+    for _ in range(opts.sweeps):
+        for c, sub in enumerate(subs):
+            if sub is None:
+                continue
+            size = np.concatenate([theta[c * d] * steps] + [
+                pe.force_from_fringes(n, diameter, scene.fringe_value) * steps
+                for n in branches[c]])
+            if d == 2:
+                now = theta[c * d + 1] / theta[c * d] if theta[c * d] > 0 else 0.0
+                ratio = np.r_[now, scene.friction * np.linspace(-1, 1, opts.tangent_levels)]
+                size, ratio = (v.ravel() for v in np.meshgrid(size, ratio))
+            thetas = np.repeat(theta[:, None], size.size, axis=1)
+            thetas[c * d] = size
+            if d == 2:
+                thetas[c * d + 1] = ratio * size
+            light = sub.light_many(thetas)
+            cost = ((background + gain * light - data[nearest == c, None]) ** 2).sum(axis=0)
+            theta[c * d: c * d + d] = thetas[c * d: c * d + d, np.argmin(cost)]
+        theta = _balanced(theta, beta, scene.friction, frictionless)
+    return theta
+
+
+def _scale_scan(model, data, theta, levels, opts):
+    """Starts along the ray s·θ, s within ±25 %: the best ``opts.restarts`` local minima."""
+    gain, background = levels
+    scales = np.geomspace(0.8, 1.25, 4 * opts.scan // 3 + 1)
+    light = model.light_many(theta[:, None] * scales[None, :])
+    cost = ((background + gain * light - data[:, None]) ** 2).sum(axis=0)
+    inner = np.r_[True, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
+    best = sorted(np.flatnonzero(inner), key=lambda i: cost[i])[: max(opts.restarts, 1)]
+    return [theta * scales[i] for i in best]
+
+
+def solve_grain(
+    image: np.ndarray,
+    x_px: float,
+    y_px: float,
+    r_px: float,
+    beta,
+    scene: Scene,
+    *,
+    options: SolveOptions | str | None = None,
+    gain: float | None = None,
+    background: float | None = None,
+    saturated: np.ndarray | None = None,
+    edge: bool = False,
+    keep_model: bool = False,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
+) -> GrainFit:
+    """Fit the contact forces (N) of one grain at (x_px, y_px), radius r_px, in ``image``.
+
+    ``image``: fringe image as fractions of full scale (float), pixel (row, col)
+    centred at (x, y) = (col, row); ``beta``: contact angles (rad, DESIGN.md §2);
+    ``gain``/``background``: the camera's calibrated levels (fitted when None);
+    ``saturated``: bool mask of clipped pixels (default: image ≥ 1 − 0.5/255);
+    ``edge``: the grain is known to be cut by a wall or border (flagged, unsolved);
+    ``keep_model``: store the fitted model patch (NaN off the fitted pixels);
+    ``start``: (f_n, f_t) per contact (N) to start from instead of the G² start and
+    fringe-order search (NaN entries: 0, then the load balanced).
+    Options default to the scene's preset.
+    """
+    opts = solve_options(scene if options is None else options)
+    beta = np.atleast_1d(np.asarray(beta, dtype=float))
+    k = beta.size
+    frictionless = scene.frictionless
+    margin = _blur_half_width(scene.blur_px) + 2
+    window, clipped = _window(x_px, y_px, r_px, margin, image.shape)
+    if k == 0:
+        return _unsolved(0, "no_contacts", window=window)
+    if edge or clipped:
+        return _unsolved(k, "edge", window=window)
+    if k == 1:
+        return _unsolved(k, "one_contact", window=window)
+    r0, r1, c0, c1 = window
+    patch = np.asarray(image[r0:r1, c0:c1], dtype=float)
+    cx, cy = x_px - c0, y_px - r0
+    sat = (patch >= 1.0 - 0.5 / 255) if saturated is None else np.asarray(saturated)[r0:r1, c0:c1]
+    full = _sample_mask(patch.shape, cx, cy, r_px, beta,
+                        dataclasses.replace(opts, stride=1, max_pixels=10**9))
+    n_full = int(full.sum())
+    if n_full and sat[full].mean() > opts.max_saturated:
+        return _unsolved(k, "saturated", n_full, window)
+    sample = _sample_mask(patch.shape, cx, cy, r_px, beta, opts, excluded=sat)
+    n_pix = int(sample.sum())
+    m = k if frictionless else 2 * k
+    if n_pix < max(opts.min_pixels, 2 * m + 2):
+        return _unsolved(k, "too_few_pixels", n_pix, window)
+
+    model = GrainModel(patch.shape, cx, cy, r_px, beta, sample, scene=scene,
+                       oversample=opts.oversample, frictionless=frictionless)
+    # Search and screening on the pixel-centre model (4× cheaper), polish on the full one.
+    coarse = model if opts.oversample == 1 else GrainModel(
+        patch.shape, cx, cy, r_px, beta, sample, scene=scene, oversample=1,
+        frictionless=frictionless)
+    data = patch.ravel()[model.sample_idx]
+    f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
+    balance = balance_matrix(beta, frictionless) * (opts.balance_weight * np.sqrt(n_pix) / f_1)
+    fixed = None if gain is None or background is None else (float(gain), float(background))
+    lo_hi = np.percentile(data, [1, 99])
+    gain0 = fixed[0] if fixed else max(lo_hi[1] - lo_hi[0], 1e-3)
+    problem = _Problem(model, data, balance, fixed)
+    rough = _Problem(coarse, data, balance, fixed)
+    levels = fixed or (gain0, lo_hi[0])
+    if start is None:
+        searched = _fringe_search(coarse, data, patch, cx, cy, r_px, beta, scene, opts, levels,
+                                  frictionless)
+        starts = (searched + _scale_scan(coarse, data, searched[0], levels, opts))
+        starts = starts[: max(opts.restarts, 1)]
+    else:
+        theta = pe.pack_forces(*start) if not frictionless else np.asarray(start[0], float)
+        starts = [_balanced(np.nan_to_num(theta), beta, scene.friction, frictionless)]
+    best = _descend(rough, starts, levels, fixed, scene, frictionless, opts)
+    # A misfit far above the noise means a wrong fringe branch: random multi-start.
+    rng = np.random.default_rng(0)
+    for _ in range(opts.escalations):
+        if np.sqrt(best[1] / n_pix) <= opts.misfit * levels[0]:
+            break
+        # around the best fit, around every start, and anywhere in 0.05–10 fringes
+        centres = [best[0][:m]] + starts
+        f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
+        anywhere = pe.pack_forces(np.full(k, f_1), 0.0) if not frictionless else np.full(k, f_1)
+        cand = []
+        for c in range(opts.candidates):
+            if c % 3 == 2:
+                factors = np.exp(rng.uniform(np.log(0.05), np.log(10.0), m))
+                centre = anywhere
+            else:
+                factors = np.exp(rng.uniform(-0.9, 0.9, m))
+                centre = centres[c % len(centres)]
+            if not frictionless:
+                factors[1::2] = factors[0::2]
+            cand.append(_balanced(centre * factors, beta, scene.friction, frictionless))
+        cand = np.column_stack(cand)
+        light = coarse.light_many(cand)
+        cost = ((levels[1] + levels[0] * light - data[:, None]) ** 2).sum(axis=0)
+        picks = [cand[:, i] for i in np.argsort(cost)[: max(opts.restarts, 1)]]
+        run = _descend(rough, picks, levels, fixed, scene, frictionless, opts)
+        if run[1] < best[1]:
+            best = run
+    if coarse is not model:
+        best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
+                                    opts.max_iter, opts.ftol)
+    p, cost, r, j, converged = best
+    return _finish(p, cost, r, j, converged, problem, model, beta, k, frictionless, opts,
+                   window, keep_model, patch.shape)
+
+
+def _finish(p, cost, r, j, converged, problem, model, beta, k, frictionless, opts, window,
+            keep_model, shape) -> GrainFit:
+    """Errors, condition number and the quadratic model of the pixel misfit at the fit."""
+    n = problem.data.size
+    m = problem.m
+    r_pix, j_pix = r[:n], j[:n]
+    dof = max(n - j.shape[1], 1)
+    var = max(r_pix @ r_pix / dof, 1e-300)
+    h_pix = j_pix.T @ j_pix / var
+    g_pix = j_pix.T @ r_pix / var
+    if j.shape[1] > m:  # profile out gain and background
+        h_tn = h_pix[:m, m:]
+        h_nn_inv = np.linalg.pinv(h_pix[m:, m:])
+        info = h_pix[:m, :m] - h_tn @ h_nn_inv @ h_tn.T
+        grad = g_pix[:m] - h_tn @ h_nn_inv @ g_pix[m:]
+    else:
+        info, grad = h_pix, g_pix
+    bal = problem.balance / np.sqrt(var)
+    total = info + bal.T @ bal
+    eig = np.linalg.eigvalsh(total)
+    cond = float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 0 else np.inf
+    err = np.sqrt(np.clip(np.diag(np.linalg.pinv(total)), 0, None))
+    theta = p[:m]
+    gain, background = problem.scale(p)
+    if frictionless:
+        f_n, f_t, f_n_err, f_t_err = theta, np.zeros(k), err, np.zeros(k)
+    else:
+        f_n, f_t, f_n_err, f_t_err = theta[0::2], theta[1::2], err[0::2], err[1::2]
+    flags = []
+    if np.sqrt(r_pix @ r_pix / n) > opts.misfit * gain:
+        flags.append("poor_fit")
+    if not converged:
+        flags.append("not_converged")
+    if cond > opts.max_cond:
+        flags.append("ill_conditioned")
+    model_patch = None
+    if keep_model:
+        model_patch = np.full(shape[0] * shape[1], np.nan)
+        model_patch[model.sample_idx] = background + gain * model.light(theta, jac=False)[0]
+        model_patch = model_patch.reshape(shape)
+    return GrainFit(
+        f_n=np.array(f_n, dtype=float), f_t=np.array(f_t, dtype=float),
+        f_n_err=np.array(f_n_err), f_t_err=np.array(f_t_err),
+        residual=float(np.sqrt(r_pix @ r_pix / n)), converged=bool(converged), cond=cond,
+        flag=",".join(flags), gain=float(gain), background=float(background), n_pixels=n,
+        cost=float(cost), theta=theta.copy(), information=info, gradient=grad,
+        balance_rows=bal, model=model_patch, window=window,
+    )
+
+
+# ---------------------------------------------------------------- frame level
+
+
+@dataclass
+class _Task:
+    """One grain's work item, small enough to ship to a worker."""
+
+    patch: np.ndarray
+    saturated: np.ndarray
+    x_px: float
+    y_px: float
+    r_px: float
+    beta: np.ndarray
+    edge: bool
+    offset: tuple[int, int]
+    scene: Scene
+    options: SolveOptions
+    gain: float | None
+    background: float | None
+    keep_model: bool
+    start: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def _run_task(task: _Task) -> GrainFit:
+    fit = solve_grain(task.patch, task.x_px, task.y_px, task.r_px, task.beta, task.scene,
+                      options=task.options, gain=task.gain, background=task.background,
+                      saturated=task.saturated, edge=task.edge, keep_model=task.keep_model,
+                      start=task.start)
+    if fit.window is not None:
+        r0, r1, c0, c1 = fit.window
+        dr, dc = task.offset
+        fit.window = (r0 + dr, r1 + dr, c0 + dc, c1 + dc)
+    return fit
+
+
+def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFrame,
+              frictionless: bool, mu: float):
+    """Reciprocity over the network: one (f_n, f_t) per contact_id from all solved sides.
+
+    Minimises Σ_grains [½ δᵀ H δ + gᵀ δ + ½ |W x_i|²] (δ = x_i − θ_i; H, g, W the
+    grain's pixel information, gradient and balance rows) over the per-contact
+    unknowns x, a sparse normal system; returns per directed row (f_n, f_t,
+    f_n_err, f_t_err, sides) with NaN where no side was solved.
+    """
+    ids = contacts["contact_id"].to_numpy()
+    units, unit_of_row = np.unique(ids, return_inverse=True)
+    d = 1 if frictionless else 2
+    n_unk = units.size * d
+    sides = np.zeros(units.size, int)
+    blocks_i, blocks_j, blocks_v = [], [], []
+    rhs = np.zeros(n_unk)
+    for fit, rr in zip(fits, rows, strict=True):
+        if not fit.solved:
+            continue
+        u = unit_of_row[rr]
+        sides[u] += 1
+        index = (u[:, None] * d + np.arange(d)[None, :]).ravel()
+        mat = fit.information + fit.balance_rows.T @ fit.balance_rows
+        rhs[index] += fit.information @ fit.theta - fit.gradient
+        ii, jj = np.meshgrid(index, index, indexing="ij")
+        blocks_i.append(ii.ravel())
+        blocks_j.append(jj.ravel())
+        blocks_v.append(mat.ravel())
+    nan = np.full(len(contacts), np.nan)
+    if not blocks_v:
+        return nan, nan.copy(), nan.copy(), nan.copy(), sides[unit_of_row]
+    seen = np.repeat(sides > 0, d)
+    mat = sp.coo_matrix((np.concatenate(blocks_v), (np.concatenate(blocks_i),
+                         np.concatenate(blocks_j))), shape=(n_unk, n_unk)).tocsc()
+    keep = np.flatnonzero(seen)
+    mat = mat[keep][:, keep]
+    mat = mat + sp.identity(keep.size, format="csc") * 1e-12 * abs(mat.diagonal()).max()
+    lu = spla.splu(mat.tocsc())
+    x = np.full(n_unk, np.nan)
+    x[keep] = lu.solve(rhs[keep])
+    var = np.full(n_unk, np.nan)
+    chunk = 512
+    for start in range(0, keep.size, chunk):
+        cols = np.arange(start, min(start + chunk, keep.size))
+        e = np.zeros((keep.size, cols.size))
+        e[cols, np.arange(cols.size)] = 1.0
+        var[keep[cols]] = lu.solve(e)[cols, np.arange(cols.size)]
+    err = np.sqrt(np.clip(var, 0, None))
+    x = x.reshape(-1, d)
+    err = err.reshape(-1, d)
+    if frictionless:
+        f_n, f_t = np.maximum(x[:, 0], 0.0), np.where(sides > 0, 0.0, np.nan)
+        e_n, e_t = err[:, 0], np.where(sides > 0, 0.0, np.nan)
+    else:
+        proj = _project(x.ravel(), mu, False).reshape(-1, 2)
+        proj[sides == 0] = np.nan
+        f_n, f_t, e_n, e_t = proj[:, 0], proj[:, 1], err[:, 0], err[:, 1]
+    return (f_n[unit_of_row], f_t[unit_of_row], e_n[unit_of_row], e_t[unit_of_row],
+            sides[unit_of_row])
+
+
+def calibrate_levels(fits: list[GrainFit]) -> tuple[float, float] | None:
+    """Frame (gain, background): medians over converged fits with fitted levels, or None."""
+    good = [f for f in fits if f.solved and f.converged and np.isfinite(f.gain)]
+    if not good:
+        return None
+    return float(np.median([f.gain for f in good])), float(np.median([f.background for f in good]))
+
+
+def solve_frame(
+    fringe_image: np.ndarray,
+    grains: pd.DataFrame,
+    contacts: pd.DataFrame,
+    scene: Scene,
+    *,
+    executor: Executor | str | None = None,
+    saturated: np.ndarray | None = None,
+    options: SolveOptions | str | None = None,
+    gain: float | None = None,
+    background: float | None = None,
+    calibration_grains: int = 12,
+    keep_model: bool = False,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Contact forces of one frame: per-grain fits, then reciprocity over the network.
+
+    ``fringe_image``: float, fractions of full scale; ``grains``: id, x_px, y_px,
+    r_px (+ x, y, r; optional ``edge``); ``contacts``: directed rows (contact_id,
+    i, j / WALL, wall, beta; rows with ``valid`` False are returned unfitted, NaN,
+    with a flag). ``gain``/``background``: calibrated camera levels;
+    when absent they are fitted on the ``calibration_grains`` grains with the
+    most fringes (largest G²) and their medians used for all grains.
+
+    Returns ``(grains_out, contacts_out)``. Grain columns added: solved, flag
+    ("" or comma-separated reasons: no_contacts, one_contact, edge, saturated,
+    too_few_pixels — unsolvable; poor_fit — the fit does not reproduce the image
+    (RMS residual above ``misfit``·gain, a wrong fringe branch): its forces are kept
+    in f_n_fit but not used; not_converged, ill_conditioned — solved, use with care),
+    residual (RMS, full-scale fractions), converged, cond, n_contacts, n_pixels, i0 and
+    background (levels used), net_force
+    (|ΣF| / Σ f_n after reconciliation). Contact columns: f_n, f_t (N; both rows of
+    a contact equal), f_n_err, f_t_err (standard errors, N), f_n_fit, f_t_fit
+    (grain i's own fit), sides (grain fits that entered: 0–2), solved, flag
+    ("" or why there is no force). Frictionless scenes: f_t ≡ 0 by assumption.
+    """
+    check_grains(grains, "solve_frame grains")
+    check_contacts(contacts, grains, "solve_frame contacts", forces=False)
+    if "valid" in contacts.columns and not contacts["valid"].all():
+        keep = contacts["valid"].to_numpy(dtype=bool)
+        g_out, c_out = solve_frame(fringe_image, grains, contacts[keep], scene,
+                                   executor=executor, saturated=saturated, options=options,
+                                   gain=gain, background=background,
+                                   calibration_grains=calibration_grains,
+                                   keep_model=keep_model)
+        rest = contacts[~keep].assign(f_n=np.nan, f_t=np.nan, f_n_err=np.nan, f_t_err=np.nan,
+                                      sides=0, f_n_fit=np.nan, f_t_fit=np.nan, solved=False,
+                                      flag="not a contact (valid=False): not fitted")
+        c_out = pd.concat([c_out, rest]).sort_values(["i", "contact_id"], kind="stable")
+        return g_out, c_out.reset_index(drop=True)
+    opts = solve_options(scene if options is None else options)
+    image = np.asarray(fringe_image, dtype=float)
+    sat = (image >= 1.0 - 0.5 / 255) if saturated is None else np.asarray(saturated, dtype=bool)
+    contacts = contacts.reset_index(drop=True)
+    rows_of = contacts.groupby("i").indices
+    beta_all = contacts["beta"].to_numpy(dtype=float)
+    margin = _blur_half_width(scene.blur_px) + 3
+    has_edge = "edge" in grains.columns
+
+    def tasks(level_gain, level_bg, which):
+        out = []
+        for g in which:
+            row = grains.iloc[g]
+            rr = rows_of.get(row["id"], np.array([], int))
+            (r0, r1, c0, c1), _ = _window(row["x_px"], row["y_px"], row["r_px"], margin,
+                                          image.shape)
+            out.append(_Task(
+                patch=image[r0:r1, c0:c1], saturated=sat[r0:r1, c0:c1],
+                x_px=float(row["x_px"]) - c0, y_px=float(row["y_px"]) - r0,
+                r_px=float(row["r_px"]), beta=beta_all[rr],
+                edge=bool(row["edge"]) if has_edge else False,
+                offset=(r0, c0), scene=scene, options=opts, gain=level_gain,
+                background=level_bg, keep_model=keep_model,
+            ))
+        return out
+
+    own = not isinstance(executor, Executor)
+    runner = make_executor(executor)
+    try:
+        levels = None if gain is None or background is None else (gain, background)
+        if levels is None:
+            g2 = np.array([_grain_g2(image, row) for row in grains.itertuples()])
+            order = np.argsort(-g2)[:calibration_grains]
+            levels = calibrate_levels(runner.map(_run_task, tasks(None, None, order)))
+        all_grains = range(len(grains))
+        fits = runner.map(_run_task, tasks(*(levels or (None, None)), all_grains))
+        # Grains whose fit failed (poor_fit) restart from their neighbours' forces.
+        rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
+        for _ in range(opts.network_rounds):
+            poor = [k for k, f in enumerate(fits) if f.theta is not None and not f.solved]
+            if not poor:
+                break
+            f_n, f_t, *_ = reconcile(fits, rows, contacts, scene.frictionless, scene.friction)
+            retry = tasks(*(levels or (None, None)), poor)
+            for task, k in zip(retry, poor, strict=True):
+                rr = rows[k]
+                known = np.isfinite(f_n[rr])
+                if not known.any():
+                    continue  # nothing from the network: keep the grain's own start
+                typical = np.median(f_n[rr][known])
+                task.start = (np.where(known, f_n[rr], typical), np.where(known, f_t[rr], 0.0))
+            improved = False
+            for k, new in zip(poor, runner.map(_run_task, retry), strict=True):
+                if new.cost < fits[k].cost:
+                    fits[k], improved = new, True
+            if not improved:
+                break
+    finally:
+        if own:
+            runner.close()
+    return _tables(fits, grains, contacts, rows_of, scene)
+
+
+def _grain_g2(image, row) -> float:
+    """Mean squared gradient over a grain's inner disk (ranks grains for calibration)."""
+    (r0, r1, c0, c1), _ = _window(row.x_px, row.y_px, 0.7 * row.r_px, 0, image.shape)
+    patch = image[r0:r1, c0:c1]
+    if patch.shape[0] < 3 or patch.shape[1] < 3:
+        return 0.0
+    gy, gx = np.gradient(patch)
+    return float(np.mean(gx**2 + gy**2))
+
+
+def _tables(fits, grains, contacts, rows_of, scene):
+    """Assemble the output grain and contact tables from the fits."""
+    rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
+    f_n, f_t, e_n, e_t, sides = reconcile(fits, rows, contacts, scene.frictionless,
+                                          scene.friction)
+    c = contacts.copy()
+    c["f_n"], c["f_t"], c["f_n_err"], c["f_t_err"], c["sides"] = f_n, f_t, e_n, e_t, sides
+    c["f_n_fit"], c["f_t_fit"] = np.nan, np.nan
+    flag_of = dict(zip(grains["id"], (f.flag for f in fits), strict=True))
+    for fit, rr in zip(fits, rows, strict=True):
+        if fit.theta is not None:
+            c.loc[rr, "f_n_fit"] = fit.f_n
+            c.loc[rr, "f_t_fit"] = fit.f_t
+    c["solved"] = np.isfinite(c["f_n"].to_numpy())
+    why = []
+    for i, j, wall, ok in c[["i", "j", "wall", "solved"]].itertuples(index=False):
+        if ok:
+            why.append("")
+            continue
+        parts = [f"grain {i}: {flag_of.get(i) or 'unsolved'}"]
+        if j != WALL:
+            parts.append(f"grain {j}: {flag_of.get(j) or 'unsolved'}")
+        else:
+            parts.append(f"{wall} wall: seen from one side")
+        why.append("; ".join(parts))
+    c["flag"] = why
+
+    g = grains.copy()
+    g["solved"] = [f.solved for f in fits]
+    g["flag"] = [f.flag for f in fits]
+    g["residual"] = [f.residual for f in fits]
+    g["converged"] = [f.converged for f in fits]
+    g["cond"] = [f.cond for f in fits]
+    g["n_contacts"] = [len(r) for r in rows]
+    g["n_pixels"] = [f.n_pixels for f in fits]
+    g["i0"] = [f.gain for f in fits]
+    g["background"] = [f.background for f in fits]
+    net = np.full(len(g), np.nan)
+    vectors = force_vectors(c)
+    for k, rr in enumerate(rows):
+        total = c["f_n"].to_numpy()[rr].sum()
+        if fits[k].solved and total > 0:
+            net[k] = np.hypot(*vectors[rr].sum(axis=0)) / total
+    g["net_force"] = net
+    return g, c

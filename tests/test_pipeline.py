@@ -1,0 +1,115 @@
+"""End to end: a synthetic biax folder with known forces through `photoforce run`."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial import cKDTree
+
+from photoforce.camera import Camera
+from photoforce.config import Scene, SizeClass
+from photoforce.packing import jammed_packing, packing_to_scene
+from photoforce.pipeline import frame_stages, run_folder
+from photoforce.store import read_store
+from photoforce.synth import render_frame, write_frame
+
+SCENE = Scene(
+    meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, walls=True, blur_px=0.7,
+    size_classes=(SizeClass("small", 24.0), SizeClass("large", 28.8)), expected_grains=30,
+)
+
+
+@pytest.fixture(scope="module")
+def biax(tmp_path_factory):
+    """Two good frames and one truncated file; returns (folder, truth tables per frame)."""
+    folder = tmp_path_factory.mktemp("biax")
+    packing = jammed_packing(30, 1e-3, size_ratio=1.2, large_fraction=0.2, friction=0.5,
+                             walls=True, seed=5)
+    grains, contacts, info = packing_to_scene(
+        packing, radius_px_small=24.0, meters_per_pixel=SCENE.meters_per_pixel,
+        fringe_value=SCENE.fringe_value, mean_fringes=1.5,
+    )
+    shape = (info["height_px"], info["width_px"])
+    truth = {}
+    for k in (1, 2):
+        frame = render_frame(grains, contacts, SCENE, shape, Camera(), seed=k,
+                             walls_px=info["walls_px"])
+        write_frame(frame, folder, f"run_{k}", SCENE)
+        truth[f"run_{k}"] = (frame.grains, frame.contacts)
+    (folder / "run_3.png").write_bytes((folder / "run_1.png").read_bytes()[:5000])
+    return folder, truth
+
+
+@pytest.fixture(scope="module")
+def reduced(biax, tmp_path_factory):
+    folder, truth = biax
+    out = tmp_path_factory.mktemp("out")
+    summary = run_folder(folder, out, SCENE)
+    return out, summary, truth
+
+
+def test_stages_follow_the_scene():
+    assert frame_stages(SCENE) == ["read", "walls", "detect", "contacts", "solve", "stress"]
+    assert "walls" not in frame_stages(SCENE.replace(walls=False))
+
+
+def test_bad_frame_is_reported_and_the_others_go_on(reduced):
+    out, summary, _ = reduced
+    by_frame = summary.set_index("frame")
+    assert list(by_frame["status"]) == ["ok", "ok", "error"]
+    message = by_frame.loc["run_3", "message"]
+    assert "run_3.png" in message and "\n" not in message
+    for name in ("run_1", "run_2"):
+        assert (out / "frames" / f"{name}.h5").exists()
+        assert (out / "tables" / f"{name}_contacts.csv").exists()
+    assert (out / "tracks.csv").exists() and (out / "summary.csv").exists()
+    assert not list(out.rglob("*.part"))
+
+
+def test_grains_contacts_and_forces_match_the_truth(reduced):
+    out, _, truth = reduced
+    tables, meta = read_store(out / "frames" / "run_1.h5")
+    grains, contacts = tables["grains"], tables["contacts"]
+    true_grains, true_contacts = truth["run_1"]
+    assert len(grains) == len(true_grains)
+    assert meta["stages"] == frame_stages(SCENE)
+    # Match detected grains to true ones by centre.
+    dist, idx = cKDTree(true_grains[["x_px", "y_px"]]).query(grains[["x_px", "y_px"]])
+    assert np.max(dist) < 0.5
+    to_true = dict(zip(grains["id"], true_grains["id"].to_numpy()[idx], strict=True))
+    key = [(to_true[i], to_true.get(j, -1), w) for i, j, w in
+           contacts[["i", "j", "wall"]].itertuples(index=False)]
+    found = contacts.assign(key=key).set_index("key")
+    true_key = list(true_contacts[["i", "j", "wall"]].itertuples(index=False, name=None))
+    want = true_contacts.assign(key=[(i, j, w if isinstance(w, str) else "")
+                                     for i, j, w in true_key]).set_index("key")
+    common = found.index.intersection(want.index)
+    solved = found.loc[common, "solved"].astype(bool)
+    both = common[solved.to_numpy()]
+    f_true = np.hypot(want.loc[both, "f_n"], want.loc[both, "f_t"]).to_numpy()
+    f_fit = np.hypot(found.loc[both, "f_n"], found.loc[both, "f_t"]).to_numpy()
+    strong = f_true > np.median(f_true) * 0.3
+    rel = np.abs(f_fit[strong] - f_true[strong]) / f_true[strong]
+    assert len(rel) > 20
+    assert np.median(rel) < 0.05
+    unsolved = contacts[~contacts["solved"].astype(bool)]
+    assert unsolved["f_n"].isna().all()  # no made-up numbers
+
+
+def test_rerun_resumes_without_redoing_frames(biax, reduced):
+    folder, _ = biax
+    out, _, _ = reduced
+    store = out / "frames" / "run_1.h5"
+    before = store.stat().st_mtime_ns
+    again = run_folder(folder, out, SCENE)
+    assert store.stat().st_mtime_ns == before
+    assert list(again["message"][:2]) == ["done before", "done before"]
+    tracks = pd.read_csv(out / "tracks.csv")
+    # The same packing in both frames: each track joins grains at the same place.
+    where = []
+    for name in ("run_1", "run_2"):
+        grains = read_store(out / "frames" / f"{name}.h5")[0]["grains"]
+        ids = tracks[tracks["frame"] == name].set_index("id")["track_id"]
+        where.append(grains.assign(track_id=ids.loc[grains["id"]].to_numpy())
+                     .set_index("track_id")[["x_px", "y_px"]].sort_index())
+    assert (where[0].index == where[1].index).all()
+    assert np.max(np.abs(where[0].to_numpy() - where[1].to_numpy())) < 0.5

@@ -1,0 +1,261 @@
+"""Inverse force solve against known-answer images (synth) and hand-checked edge cases."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from photoforce import photoelastic as pe
+from photoforce import solve, synth
+from photoforce.camera import NOISELESS, Camera
+from photoforce.config import Scene, SizeClass
+from photoforce.tables import WALL
+
+MPP, FS = 1e-4, 200.0
+WALLS = ("left", "right", "top", "bottom")
+
+
+def make_scene(r_px=30.0, friction=0.5, blur=0.0, preset="balanced"):
+    return Scene(meters_per_pixel=MPP, fringe_value=FS, size_classes=(SizeClass("s", r_px),),
+                 friction=friction, blur_px=blur, preset=preset)
+
+
+def balanced_load(rng, k, fringes, r_px, mu=0.5, min_gap=0.7):
+    """k contacts with force and torque balance, f_n ≈ ``fringes`` fringes, in the μ cone."""
+    diameter = 2 * r_px * MPP
+    for _ in range(10_000):
+        beta = np.sort(rng.uniform(0, 2 * np.pi, k))
+        if np.diff(np.r_[beta, beta[0] + 2 * np.pi]).min() < min_gap:
+            continue
+        f_n = pe.force_from_fringes(rng.uniform(0.6, 1.0, k) * fringes, diameter, FS)
+        bal = solve.balance_matrix(beta)
+        theta = pe.pack_forces(f_n, 0.0)
+        theta -= bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
+        if np.all(theta[0::2] > 0) and np.all(np.abs(theta[1::2]) <= mu * theta[0::2]):
+            return beta, theta[0::2], theta[1::2]
+    raise RuntimeError("no balanced load found")
+
+
+def render_grain(beta, f_n, f_t, r_px, scene, camera=NOISELESS, seed=0, centre=None):
+    """Image (fraction of full scale) of one grain loaded through wall-type (one-sided) contacts."""
+    size = int(2 * r_px + 16)
+    cx, cy = centre or ((size - 1) / 2 + 0.3, (size - 1) / 2 - 0.2)
+    grains = pd.DataFrame({"id": [0], "x": [cx * MPP], "y": [cy * MPP], "r": [r_px * MPP]})
+    contacts = pd.DataFrame({
+        "contact_id": np.arange(len(beta)), "i": 0, "j": WALL,
+        "wall": [WALLS[k % 4] for k in range(len(beta))],
+        "beta": beta, "f_n": f_n, "f_t": f_t,
+    })
+    frame = synth.render_frame(grains, contacts, scene, (size, size), camera=camera, seed=seed)
+    return frame.fringe / camera.full_scale, cx, cy
+
+
+def force_error(fit, f_n, f_t):
+    return np.hypot(fit.f_n - f_n, fit.f_t - f_t) / np.hypot(f_n, f_t)
+
+
+@pytest.mark.parametrize("fringes", [0.3, 1.0, 3.0])
+def test_noise_free_grains_are_recovered_or_flagged(fringes):
+    """Exact answers for most random loads; a wrong fringe branch is flagged poor_fit."""
+    rng = np.random.default_rng(int(fringes * 10))
+    scene = make_scene()
+    exact = 0
+    for _ in range(4):
+        beta, f_n, f_t = balanced_load(rng, 4, fringes, 30)
+        image, cx, cy = render_grain(beta, f_n, f_t, 30, scene)
+        fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+        good = np.max(force_error(fit, f_n, f_t)) < 1e-3
+        assert good or ("poor_fit" in fit.flag and not fit.solved)
+        if good:
+            assert fit.flag == "" and fit.converged and fit.residual < 1e-3
+            assert np.all(np.isfinite(fit.f_n_err))
+        exact += good
+    assert exact >= 2  # isolated grains; in a frame, reciprocity covers a wrong branch
+
+
+def test_camera_noise_and_blur_with_fitted_levels():
+    rng = np.random.default_rng(7)
+    camera = Camera()
+    scene = make_scene(blur=camera.blur_px)
+    beta, f_n, f_t = balanced_load(rng, 3, 1.5, 30)
+    image, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=camera, seed=3)
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene)
+    assert np.median(force_error(fit, f_n, f_t)) < 0.03
+    assert fit.gain == pytest.approx(camera.gain, rel=0.05)
+    assert fit.background == pytest.approx(camera.background, abs=0.01)
+    # standard errors are the right size: the errors are a few sigma at most
+    z = np.abs(fit.f_n - f_n) / fit.f_n_err
+    assert np.all(fit.f_n_err > 0) and np.median(z) < 4
+
+
+def test_frictionless_scene_fits_normal_forces_only():
+    scene = make_scene(friction=0.0)
+    beta = np.array([0.3, 0.3 + 2 * np.pi / 3, 0.3 + 4 * np.pi / 3])
+    f_n = np.full(3, pe.force_from_fringes(1.2, 60 * MPP, FS))
+    image, cx, cy = render_grain(beta, f_n, 0 * f_n, 30, scene)
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+    assert np.allclose(fit.f_t, 0.0) and np.allclose(fit.f_t_err, 0.0)
+    assert np.max(np.abs(fit.f_n / f_n - 1)) < 1e-3
+
+
+def test_one_contact_is_flagged_not_solved():
+    scene = make_scene()
+    image, cx, cy = render_grain([0.5], [0.1], [0.0], 30, scene)
+    fit = solve.solve_grain(image, cx, cy, 30, [0.5], scene, gain=1.0, background=0.0)
+    assert fit.flag == "one_contact" and not fit.solved
+    assert np.all(np.isnan(fit.f_n)) and np.all(np.isnan(fit.f_t))
+
+
+def test_grain_cut_by_the_border_is_flagged():
+    scene = make_scene()
+    beta = np.array([0.0, np.pi])
+    f = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    image, cx, cy = render_grain(beta, [f, f], [0, 0], 30, scene, centre=(20.0, 40.0))
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+    assert fit.flag == "edge" and np.all(np.isnan(fit.f_n))
+    flagged = solve.solve_grain(image, 40.3, 40.0, 30, beta, scene, edge=True)
+    assert flagged.flag == "edge"
+
+
+def test_saturated_pixels_are_left_out_or_the_grain_flagged():
+    scene = make_scene()
+    rng = np.random.default_rng(3)
+    beta, f_n, f_t = balanced_load(rng, 3, 1.0, 30)
+    image, cx, cy = render_grain(beta, f_n, f_t, 30, scene)
+    # gain 1.04: the brightest fringes clip at full scale
+    clipped = np.clip(1.04 * image, 0, 1)
+    assert (clipped == 1).sum() > 20
+    fit = solve.solve_grain(clipped, cx, cy, 30, beta, scene, gain=1.04, background=0.0)
+    assert fit.flag == "" and np.max(force_error(fit, f_n, f_t)) < 1e-3
+    # a grain that is mostly clipped is flagged, with no forces
+    burnt = np.clip(4.0 * image + 0.5, 0, 1)
+    fit = solve.solve_grain(burnt, cx, cy, 30, beta, scene, gain=4.0, background=0.5)
+    assert fit.flag == "saturated" and np.all(np.isnan(fit.f_n))
+
+
+def test_nearly_coincident_contacts_are_flagged_or_accurate():
+    scene = make_scene()
+    f = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    beta = np.array([0.0, np.deg2rad(6.0), np.pi + np.deg2rad(3.0)])
+    f_n = np.array([f / 2, f / 2, f * np.cos(np.deg2rad(3.0))])
+    bal = solve.balance_matrix(beta)
+    theta = pe.pack_forces(f_n, 0.0)
+    theta -= bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
+    f_n, f_t = theta[0::2], theta[1::2]
+    image, cx, cy = render_grain(beta, f_n, f_t, 30, scene)
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+    assert np.all(np.isfinite(fit.f_n)) and np.all(np.isfinite(fit.f_n_err))
+    # the pair's total is well determined whatever the split
+    total = fit.f_n[0] + fit.f_n[1]
+    assert total == pytest.approx(f_n[0] + f_n[1], rel=0.02)
+    split_ok = np.max(force_error(fit, f_n, f_t)) < 0.02
+    assert split_ok or "ill_conditioned" in fit.flag or np.max(fit.f_n_err[:2]) > 0.05 * f
+
+
+def test_many_fringes_diametric_load():
+    scene = make_scene()
+    f = pe.force_from_fringes(10.0, 60 * MPP, FS)
+    beta = np.array([0.4, 0.4 + np.pi])
+    image, cx, cy = render_grain(beta, [f, f], [0, 0], 30, scene)
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+    err = np.abs(fit.f_n / f - 1)
+    assert (np.max(err) < 0.01 and fit.flag == "") or fit.flag != ""
+    assert np.all(np.isfinite(fit.f_n))
+
+
+def test_forces_near_zero_are_finite_and_small():
+    scene = make_scene()
+    f = pe.force_from_fringes(0.02, 60 * MPP, FS)
+    beta = np.array([0.1, 0.1 + np.pi])
+    image, cx, cy = render_grain(beta, [f, f], [0, 0], 30, scene)
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
+    f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    assert np.all(np.isfinite(fit.f_n)) and np.all(fit.f_n >= 0)
+    assert np.max(np.abs(fit.f_n - f)) < 0.01 * f_1
+
+
+@pytest.mark.parametrize("r_px", [8.0, 150.0])
+def test_tiny_and_huge_disks(r_px):
+    scene = make_scene(r_px=r_px)
+    rng = np.random.default_rng(int(r_px))
+    beta, f_n, f_t = balanced_load(rng, 3, 1.0, r_px)
+    image, cx, cy = render_grain(beta, f_n, f_t, r_px, scene)
+    fit = solve.solve_grain(image, cx, cy, r_px, beta, scene, gain=1.0, background=0.0)
+    assert np.all(np.isfinite(fit.f_n))
+    assert np.max(force_error(fit, f_n, f_t)) < (0.02 if r_px > 10 else 0.05)
+
+
+def test_presets_come_from_the_scene():
+    assert solve.solve_options(make_scene(preset="fast")).oversample == 1
+    assert solve.solve_options("accurate").restarts > solve.solve_options("balanced").restarts
+    with pytest.raises(ValueError, match="preset"):
+        solve.solve_options("best")
+
+
+def test_reconcile_weights_the_two_sides_by_their_information():
+    beta = np.array([0.0])
+    a = solve.GrainFit(f_n=np.array([1.0]), f_t=np.array([0.0]), f_n_err=np.ones(1),
+                       f_t_err=np.ones(1), theta=np.array([1.0, 0.0]),
+                       information=np.diag([4.0, 4.0]), gradient=np.zeros(2),
+                       balance_rows=np.zeros((3, 2)))
+    b = solve.GrainFit(f_n=np.array([2.0]), f_t=np.array([0.5]), f_n_err=np.ones(1),
+                       f_t_err=np.ones(1), theta=np.array([2.0, 0.5]),
+                       information=np.diag([1.0, 1.0]), gradient=np.zeros(2),
+                       balance_rows=np.zeros((3, 2)))
+    contacts = pd.DataFrame({"contact_id": [7, 7], "i": [0, 1], "j": [1, 0], "wall": "",
+                             "beta": [beta[0], beta[0] + np.pi]})
+    f_n, f_t, e_n, e_t, sides = solve.reconcile([a, b], [np.array([0]), np.array([1])],
+                                                contacts, False, 0.5)
+    assert np.allclose(f_n, (4 * 1.0 + 1 * 2.0) / 5) and np.allclose(f_t, 0.5 / 5)
+    assert np.allclose(e_n, 1 / np.sqrt(5)) and np.all(sides == 2)
+
+
+@pytest.fixture(scope="module")
+def packed_frame():
+    from photoforce import packing
+
+    pack = packing.jammed_packing(14, 1e-3, friction=0.5, walls=True, seed=2)
+    grains, contacts, info = packing.packing_to_scene(
+        pack, radius_px_small=16, meters_per_pixel=MPP, fringe_value=FS, mean_fringes=0.8)
+    scene = make_scene(r_px=16.0)
+    frame = synth.render_frame(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                               camera=NOISELESS, walls_px=info["walls_px"])
+    return frame, scene
+
+
+def test_frame_solve_reciprocity_and_honest_flags(packed_frame):
+    frame, scene = packed_frame
+    truth = frame.contacts
+    geometry = truth.drop(columns=["f_n", "f_t"])
+    grains, contacts = solve.solve_frame(frame.fringe / NOISELESS.full_scale, frame.grains,
+                                         geometry, scene)
+    assert {"f_n", "f_t", "f_n_err", "f_t_err", "solved", "flag"} <= set(contacts.columns)
+    assert {"residual", "converged", "cond", "flag", "n_contacts", "i0"} <= set(grains.columns)
+    # both rows of a contact carry one reconciled value
+    pairs = contacts[contacts["j"] != WALL].groupby("contact_id")
+    assert np.all(pairs["f_n"].nunique(dropna=False) == 1)
+    # never a silent NaN: an unsolved row says why; never a silent 0 for unsolved grains
+    assert np.all(contacts.loc[~contacts["solved"], "flag"].str.len() > 0)
+    assert np.all(contacts.loc[contacts["solved"], "flag"] == "")
+    assert np.all(np.isfinite(contacts.loc[contacts["solved"], ["f_n", "f_n_err"]]))
+    unsolved = grains.loc[~grains["solved"]]
+    reasons = set(",".join(unsolved["flag"]).split(","))
+    assert reasons <= {"no_contacts", "one_contact", "edge", "poor_fit", "not_converged"}
+    solved = contacts["solved"].to_numpy()
+    err = np.hypot(contacts["f_n"] - truth["f_n"], contacts["f_t"] - truth["f_t"])
+    size = np.hypot(truth["f_n"], truth["f_t"])
+    big = solved & (size > pe.force_from_fringes(0.1, 32 * MPP, FS))
+    assert np.median(err[big] / size[big]) < 1e-3
+
+
+def test_executors_give_identical_results(packed_frame):
+    from photoforce.executor import ProcessExecutor
+
+    frame, scene = packed_frame
+    image = frame.fringe / NOISELESS.full_scale
+    geometry = frame.contacts.drop(columns=["f_n", "f_t"])
+    kwargs = dict(gain=1.0, background=0.0)
+    _, serial = solve.solve_frame(image, frame.grains, geometry, scene, **kwargs)
+    with ProcessExecutor(2) as pool:
+        _, parallel = solve.solve_frame(image, frame.grains, geometry, scene, executor=pool,
+                                        **kwargs)
+    pd.testing.assert_frame_equal(serial, parallel, check_exact=True)
