@@ -76,7 +76,7 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 
 
-class _Reader:
+class TableReader:
     """Typed access to one table of a TOML document, with errors naming file and key."""
 
     def __init__(self, table: dict[str, Any], prefix: str, source: str):
@@ -213,10 +213,10 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         raise ConfigError(f"{source}: [{unknown[0]}] is not a known table")
     if "scene" not in doc:
         raise ConfigError(f"{source}: [scene] is missing")
-    s = _Reader(doc["scene"], "scene", source)
-    m = _Reader(doc.get("material", {}), "material", source)
-    im = _Reader(doc.get("images", {}), "images", source)
-    so = _Reader(doc.get("solve", {}), "solve", source)
+    s = TableReader(doc["scene"], "scene", source)
+    m = TableReader(doc.get("material", {}), "material", source)
+    im = TableReader(doc.get("images", {}), "images", source)
+    so = TableReader(doc.get("solve", {}), "solve", source)
 
     friction = s.get("friction", float, 0.0)
     if friction < 0:
@@ -242,7 +242,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         raise ConfigError(f"{source}: [[size_classes]] is missing (give at least one)")
     classes = []
     for k, table in enumerate(raw_classes):
-        c = _Reader(table, f"size_classes[{k}]", source)
+        c = TableReader(table, f"size_classes[{k}]", source)
         classes.append(SizeClass(c.get("name", str), c.positive("radius_px")))
         c.no_unknown()
     names = [c.name for c in classes]
@@ -251,7 +251,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
 
     wall_positions: dict[str, float] = {}
     if "walls" in doc:
-        w = _Reader(doc["walls"], "walls", source)
+        w = TableReader(doc["walls"], "walls", source)
         for key in ("left", "right", "top", "bottom"):
             value = w.get(key, float, None)
             if value is not None:

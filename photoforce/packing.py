@@ -50,7 +50,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from photoforce.config import ConfigError, _Reader, load_toml
+from photoforce.config import ConfigError, TableReader, load_toml
 from photoforce.io import write_csv, write_json
 from photoforce.photoelastic import fringe_number
 from photoforce.tables import WALL, WALL_NAMES
@@ -766,7 +766,7 @@ def _read_simulation_config(path: Path) -> tuple[dict, dict, float]:
         raise ConfigError(f"{source}: [{unknown[0]}] is not a known table")
     if "simulation" not in doc:
         raise ConfigError(f"{source}: [simulation] is missing")
-    s = _Reader(doc["simulation"], "simulation", source)
+    s = TableReader(doc["simulation"], "simulation", source)
     n = s.get("n", int)
     if n < 2:
         raise s.fail("n", f"must be an integer >= 2, got {n!r}")
@@ -786,7 +786,7 @@ def _read_simulation_config(path: Path) -> tuple[dict, dict, float]:
     if not abs(strain) < 0.1:
         raise s.fail("shear_strain", f"must have |value| < 0.1, got {strain!r}")
     s.no_unknown()
-    m = _Reader(doc.get("minimiser", {}), "minimiser", source)
+    m = TableReader(doc.get("minimiser", {}), "minimiser", source)
     options = {}
     for key, kind in _Options.__annotations__.items():
         value = m.get(key, int if kind == "int" else float, None)

@@ -29,7 +29,7 @@ import numpy as np
 from photoforce import correlation as co
 from photoforce import stress
 from photoforce import theory as th
-from photoforce.config import ConfigError, _Reader, load_toml
+from photoforce.config import ConfigError, TableReader, load_toml
 from photoforce.executor import make_executor
 from photoforce.io import atomic_write_bytes, write_json
 from photoforce.packing import PackingError, jammed_packing, shear_packing
@@ -40,9 +40,9 @@ HERE = Path(__file__).resolve().parent
 def read_config(path: Path) -> dict:
     """The run settings of a paper_figures TOML file (one-line ConfigError when wrong)."""
     doc = load_toml(path)
-    run = _Reader(doc.get("run", {}), "run", str(path))
-    fig1 = _Reader(doc.get("fig1", {}), "fig1", str(path))
-    shear = _Reader(doc.get("shear", {}), "shear", str(path))
+    run = TableReader(doc.get("run", {}), "run", str(path))
+    fig1 = TableReader(doc.get("fig1", {}), "fig1", str(path))
+    shear = TableReader(doc.get("shear", {}), "shear", str(path))
     cfg = {
         "n": run.get("n", int, 1024), "packings": run.get("packings", int, 4),
         "seed": run.get("seed", int, 0), "c": run.get("c", float, 2.0),

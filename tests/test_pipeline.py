@@ -113,3 +113,19 @@ def test_rerun_resumes_without_redoing_frames(biax, reduced):
                      .set_index("track_id")[["x_px", "y_px"]].sort_index())
     assert (where[0].index == where[1].index).all()
     assert np.max(np.abs(where[0].to_numpy() - where[1].to_numpy())) < 0.5
+
+
+def test_correlate_a_run_writes_sk_and_numbers(reduced, tmp_path):
+    import json
+
+    from photoforce.cli import main
+
+    out, _, _ = reduced
+    assert main(["correlate", str(out), "--out", str(tmp_path)]) == 0
+    numbers = json.loads((tmp_path / "correlation.json").read_text())
+    assert numbers["frames"] == 2 and numbers["z_iso"] == 3.0
+    assert 2.0 <= numbers["z"] <= 6.0 and numbers["gamma_per_grain"] > 0
+    radial = pd.read_csv(tmp_path / "radial.csv")
+    assert {"qD", "s", "sk"} <= set(radial.columns) and np.isfinite(radial["sk"]).all()
+    cuts = pd.read_csv(tmp_path / "cuts.csv")
+    assert set(cuts["cut"]) == {"qx=0", "qy=0"}
