@@ -19,17 +19,16 @@ Per grain, a bounded Levenberg–Marquardt fit of the vector of pixel residuals
 - **Balance.** Force and torque balance of the grain as soft residual rows,
   weight ``balance_weight·√n_pixels / f_1`` (f_1: the force of one fringe at the
   grain's diameter; ``balance_weight`` in fractions of full scale).
-- **Start.** G² (mean squared image gradient) near each contact, read against a
-  table computed from this same model for a diametrically loaded disk of the
-  grain's radius (cached). G² rises, peaks and falls with force (blur, pixels),
-  so each contact has a rising- and a falling-branch reading; from each branch a
-  per-contact fringe-order search (each magnitude scanned on the pixels nearest
-  its contact, Gauss–Seidel, loads balanced) gives a start; short LM runs from
-  those and from the minima of a scale scan, the best continued. If the RMS
-  misfit stays above ``misfit``·gain (a wrong fringe branch), rounds of random
-  starts follow; in :func:`solve_frame`, grains still misfit restart from their
-  neighbours' reconciled forces. Search and screening use the pixel-centre model,
-  the final LM the full sub-pixel one.
+- **Start.** No search over fringe orders of the intensity: the smoothed squared
+  image gradient is fitted first (:class:`_GradientMap`; it grows smoothly with
+  the local fringe density |∇N| instead of oscillating with every fringe), from a
+  few uniform loads; each contact's magnitude is then scanned within ±25 % on the
+  pixels nearest it (Gauss–Seidel, loads balanced); short LM runs from those
+  starts (and, for ``restarts`` > 2, from the minima of a scale scan), the best
+  continued. A fit whose RMS misfit stays above ``misfit``·gain is flagged
+  ``poor_fit``; in :func:`solve_frame`, such grains restart from their neighbours'
+  reconciled forces. Starts and screening use the pixel-centre model, the final
+  LM the full sub-pixel one.
 - **Report.** RMS residual, converged flag, condition number of the weighted
   Jacobian, standard errors from the Gauss–Newton covariance (noise variance
   from the residual). Grains with one contact, cut by the image border (or
@@ -51,7 +50,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -74,8 +72,13 @@ class SolveOptions:
     search and screening use 1, the final LM polish this);
     stride: keep every ``stride``-th pixel row and column; max_pixels: raise the
     stride until at most this many pixels are fitted; max_iter: LM iterations per
-    start; restarts: LM runs from the best local minima of the fringe-order scan;
-    scan: scale levels in that scan, over ``scan_range`` × the G² start;
+    start; restarts: starts screened by short LM runs (the swept and the
+    gradient-map start, then minima of a ±25 % scale scan); screen_iter: iterations
+    of those runs; misfit: RMS misfit (× gain) above which a fit is ``poor_fit``;
+    start_fringes: uniform loads (fringes) the gradient-map fit of the start runs from;
+    scan: levels of the per-contact ±25 % scan and (4/3×) of the scale scan;
+    sweeps: Gauss–Seidel sweeps of the per-contact scan; tangent_levels: f_t/f_n
+    levels added to that scan;
     rim_px: rim band excluded (px); contact_px, contact_frac: excluded disc around
     each contact point, radius max(contact_px, contact_frac·r) (px);
     balance_weight: weight of the balance rows (fractions of full scale per f_1,
@@ -94,10 +97,9 @@ class SolveOptions:
     restarts: int = 2
     screen_iter: int = 6
     misfit: float = 0.06
-    escalations: int = 2
-    candidates: int = 48
+    start_fringes: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0, 16.0)
     scan: int = 20
-    sweeps: int = 1
+    sweeps: int = 2
     tangent_levels: int = 0
     rim_px: float = 1.5
     contact_px: float = 3.0
@@ -111,11 +113,11 @@ class SolveOptions:
 
 
 PRESETS = {
-    "fast": SolveOptions(oversample=1, stride=2, max_pixels=1500, max_iter=15, restarts=1,
-                         scan=12, sweeps=1, escalations=1, candidates=24),
+    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, restarts=1, scan=12, sweeps=1,
+                         start_fringes=(1.0, 4.0, 12.0)),
     "balanced": SolveOptions(),
-    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, sweeps=2,
-                             escalations=6, candidates=96, ftol=1e-12),
+    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, sweeps=3,
+                             ftol=1e-12),
 }
 
 
@@ -313,49 +315,6 @@ def _sample_mask(shape, cx, cy, r, beta, opts: SolveOptions, excluded=None):
         stride += 1
 
 
-def _contact_g2(patch, cx, cy, r, beta, opts: SolveOptions) -> np.ndarray:
-    """Mean squared gradient (per px²) of ``patch`` in a band around each contact point."""
-    gy, gx = np.gradient(np.asarray(patch, dtype=float))
-    g2 = gx**2 + gy**2
-    h, w = patch.shape
-    rows, cols = np.mgrid[0:h, 0:w]
-    interior = np.hypot(rows - cy, cols - cx) < r - opts.rim_px - 1.0
-    inner = max(opts.contact_px + 1.0, 0.15 * r)
-    out = np.zeros(len(beta))
-    for k, bk in enumerate(beta):
-        d = np.hypot(rows - (cy + r * np.sin(bk)), cols - (cx + r * np.cos(bk)))
-        region = interior & (d > inner) & (d < 0.6 * r)
-        out[k] = g2[region].mean() if region.any() else 0.0
-    return out
-
-
-@lru_cache(maxsize=64)
-def _g2_table(r_px: float, blur_px: float, polariscope: str, opts: SolveOptions):
-    """(fringes, G²) of a diametrically loaded disk of radius ``r_px`` seen by this model.
-
-    Cached per radius (rounded by the caller); G² for gain 1, fringes = centre order
-    (independent of the scale and fringe value, which only set the force unit).
-    """
-    scene = Scene(meters_per_pixel=1.0, fringe_value=1.0, size_classes=(),
-                  blur_px=blur_px, polariscope=polariscope)
-    margin = _blur_half_width(scene.blur_px) + 2
-    size = int(2 * np.ceil(r_px + margin)) + 1
-    c = (size - 1) / 2.0
-    beta = np.array([0.0, np.pi])
-    sample = np.hypot(*np.mgrid[0:size, 0:size] - c) < r_px - opts.rim_px
-    model = GrainModel((size, size), c, c, r_px, beta, sample, scene=scene,
-                       oversample=opts.oversample, frictionless=True)
-    diameter = 2 * r_px * scene.meters_per_pixel
-    fringes = np.geomspace(0.02, 30.0, 80)
-    g2 = np.empty_like(fringes)
-    patch = np.zeros(size * size)
-    for k, n in enumerate(fringes):
-        f = pe.force_from_fringes(n, diameter, scene.fringe_value)
-        patch[model.sample_idx] = model.light(np.array([f, f]), jac=False)[0]
-        g2[k] = _contact_g2(patch.reshape(size, size), c, c, r_px, beta[:1], opts)[0]
-    return fringes, g2
-
-
 def _project(theta: np.ndarray, mu: float, frictionless: bool) -> np.ndarray:
     """Onto f_n ≥ 0, |f_t| ≤ μ f_n (Euclidean projection onto each contact's cone)."""
     if frictionless:
@@ -445,20 +404,84 @@ def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
     return p, cost, r, j, False
 
 
-def _g2_branches(patch, cx, cy, r_px, beta, scene, opts, gain) -> np.ndarray:
-    """Per contact, the fringe orders (K, 2) that its G² means on the rising and falling branch.
+class _GradientMap:
+    """The squared image gradient near a grain as a smooth function of θ (the start's model).
 
-    The modelled G² of a contact region rises with force, peaks (fringes as dense as
-    the pixels and the blur allow) and falls: one G² value has two readings.
+    The image of a fringe pattern I = sin²(πN) has, averaged over a fringe, a squared
+    gradient (π²/2)|∇N|² (per px², I0 = 1); locally a plane wave of f = ∇N fringes/px,
+    sampled on the pixels (aliased above 0.5/px), blurred and central-differenced
+    (:meth:`_power`). Unlike the intensity, this does not oscillate with force at every
+    fringe: fitting it gives each contact's magnitude to ~10–20 % without a search over
+    fringe orders. ``data``: the image's squared central-difference gradient, smoothed
+    (normalised convolution over the fitted pixels), at every ``stride``-th pixel.
     """
-    fringes, table = _g2_table(float(np.round(r_px)), scene.blur_px, scene.polariscope, opts)
-    g2 = _contact_g2(patch, cx, cy, r_px, beta, opts) / gain**2
-    peak = int(np.argmax(table))
-    rising = np.interp(g2, table[: peak + 1], fringes[: peak + 1])
-    below = table[None, peak:] <= g2[:, None]
-    falling = np.where(below.any(axis=1), fringes[peak:][np.argmax(below, axis=1)],
-                       fringes[-1])
-    return np.column_stack((rising, falling))
+
+    def __init__(self, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless,
+                 smooth_px=1.5, stride=2):
+        gain, background = levels
+        h, w = patch.shape
+        rows, cols = np.mgrid[0:h, 0:w]
+        gy, gx = np.gradient((patch - background) / gain)
+        mask = _sample_mask(patch.shape, cx, cy, r_px, beta,
+                            dataclasses.replace(opts, stride=1, max_pixels=10**9,
+                                                rim_px=opts.rim_px + 1.0,
+                                                contact_px=opts.contact_px + 1.0))
+        num = gaussian_blur(np.where(mask, gx * gx + gy * gy, 0.0), smooth_px)
+        den = gaussian_blur(mask.astype(float), smooth_px)
+        sel = mask & (rows % stride == 0) & (cols % stride == 0) & (den > 0.3)
+        self.data = num[sel] / den[sel]
+        mpp, radius, step = scene.meters_per_pixel, r_px * scene.meters_per_pixel, 0.25
+        x, y = (cols[sel] - cx) * mpp, (rows[sel] - cy) * mpp
+
+        def basis(dx, dy):
+            a, b = pe.difference_basis(x + dx * mpp, y + dy * mpp, beta, radius)
+            return (a[:, 0::2], b[:, 0::2]) if frictionless else (a, b)
+
+        self.a, self.b = basis(0.0, 0.0)
+        (a1, b1), (a0, b0) = basis(step, 0.0), basis(-step, 0.0)
+        self.ax, self.bx = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        (a1, b1), (a0, b0) = basis(0.0, step), basis(0.0, -step)
+        self.ay, self.by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        self.fringe_value, self.blur_px = scene.fringe_value, scene.blur_px
+        self.m = self.a.shape[1]
+
+    def _power(self, fx, fy):
+        """Mean squared central-difference gradient of a plane fringe wave, and its derivatives.
+
+        (fx, fy): fringes/px. The wave is sampled at 2×2 points per pixel (amplitude
+        cos(πf/2) per axis; above 0.5/px it aliases to f − round(f)), blurred (at the
+        aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²)).
+        Returns (G, ∂G/∂fx, ∂G/∂fy).
+        """
+        cx, cy = np.cos(0.5 * np.pi * fx) ** 2, np.cos(0.5 * np.pi * fy) ** 2
+        qx, qy = np.sin(2 * np.pi * fx) ** 2, np.sin(2 * np.pi * fy) ** 2
+        ax, ay = fx - np.round(fx), fy - np.round(fy)
+        k = 4.0 * np.pi**2 * self.blur_px**2
+        e = (0.125 * cx * cy) * np.exp(-k * (ax * ax + ay * ay))  # 0.5π²/(4π²) = 1/8
+        g = e * (qx + qy)
+        gx = e * (-0.5 * np.pi * np.sin(np.pi * fx) / np.maximum(cx, 1e-300) * (qx + qy)
+                  * (cx > 1e-300) + 2 * np.pi * np.sin(4 * np.pi * fx) - 2 * k * ax * (qx + qy))
+        gy = e * (-0.5 * np.pi * np.sin(np.pi * fy) / np.maximum(cy, 1e-300) * (qx + qy)
+                  * (cy > 1e-300) + 2 * np.pi * np.sin(4 * np.pi * fy) - 2 * k * ay * (qx + qy))
+        return g, gx, gy
+
+    def __call__(self, theta, jac=True):
+        """(residual, Jacobian) of the modelled minus the measured squared gradient."""
+        a, b = self.a @ theta, self.b @ theta
+        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
+        ax, bx, ay, by = self.ax @ theta, self.bx @ theta, self.ay @ theta, self.by @ theta
+        gx, gy = (a * ax + 4.0 * b * bx) / n, (a * ay + 4.0 * b * by) / n
+        fx, fy = gx / self.fringe_value, gy / self.fringe_value
+        power, px, py = self._power(fx, fy)
+        r = power - self.data
+        if not jac:
+            return r, None
+        dn = (a[:, None] * self.a + 4.0 * b[:, None] * self.b) / n[:, None]
+        dgx = (ax[:, None] * self.a + a[:, None] * self.ax + 4.0 * (bx[:, None] * self.b
+               + b[:, None] * self.bx) - gx[:, None] * dn) / n[:, None]
+        dgy = (ay[:, None] * self.a + a[:, None] * self.ay + 4.0 * (by[:, None] * self.b
+               + b[:, None] * self.by) - gy[:, None] * dn) / n[:, None]
+        return r, (px[:, None] * dgx + py[:, None] * dgy) / self.fringe_value
 
 
 def _balanced(theta, beta, mu, frictionless):
@@ -481,45 +504,47 @@ def _descend(problem, starts, levels, fixed, scene, frictionless, opts):
     return best
 
 
-def _fringe_search(model, data, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
-    """G² starts and fringe-order search; returns the searched starts θ (N), best first.
+def _gradient_start(model, data, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
+    """Starts θ (N), best first: a fit of the squared image gradient, then a magnitude sweep.
 
-    The G² of each contact gives two candidate fringe orders (:func:`_g2_branches`).
-    From all contacts on the rising and, separately, on the falling branch, each
-    contact's magnitude is scanned over ``opts.scan`` levels within ±40 % of both
-    of its candidates, the others held, scoring the fitted pixels nearest that
-    contact (a model of those pixels only); ``opts.sweeps`` Gauss–Seidel sweeps,
-    f_t from the balance after each.
+    :class:`_GradientMap` is fitted by LM from uniform balanced loads of
+    ``opts.start_fringes`` fringes (the lowest misfit kept; a uniform 1-fringe load where
+    the map has too few pixels);
+    then each contact's magnitude is scanned within ±25 % on the fitted pixels nearest
+    it, the others held (:func:`_sweep`, ``opts.sweeps`` Gauss–Seidel sweeps).
+    Returns (swept, gradient fit).
     """
-    gain, background = levels
-    branches = _g2_branches(patch, cx, cy, r_px, beta, scene, opts, gain)
-    h, w = model.shape
+    d = 1 if frictionless else 2
     diameter = 2 * r_px * scene.meters_per_pixel
-
-    def load(fringes):
-        f_n = pe.force_from_fringes(fringes, diameter, scene.fringe_value)
-        return _balanced(f_n if frictionless else pe.pack_forces(f_n, 0.0), beta,
-                         scene.friction, frictionless)
-
+    f_1 = pe.force_from_fringes(1.0, diameter, scene.fringe_value)
+    gmap = _GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
+    best = None
+    for fringes in opts.start_fringes if gmap.data.size > gmap.m else (1.0,):
+        theta = np.zeros(beta.size * d)
+        theta[0::d] = fringes * f_1
+        theta = _balanced(theta, beta, scene.friction, frictionless)
+        run = (theta, 0.0) if gmap.data.size <= gmap.m else _levenberg_marquardt(
+            gmap, theta, scene.friction, frictionless, min(opts.max_iter, 20), 1e-6)
+        if best is None or run[1] < best[1]:
+            best = run
+    fitted = _balanced(best[0], beta, scene.friction, frictionless)
+    h, w = model.shape
     rows, cols = np.divmod(model.sample_idx, w)
     dist = np.stack([np.hypot(rows - (cy + r_px * np.sin(b)), cols - (cx + r_px * np.cos(b)))
                      for b in beta])
     nearest = np.where(dist.min(axis=0) < 0.45 * r_px, dist.argmin(axis=0), -1)
-    steps = np.geomspace(0.6, 1.0 / 0.6, max(opts.scan // 2, 2))
-    out = [_sweep(load(branches[:, b]), branches, steps, model, data, nearest, cx, cy, r_px,
-                  beta, scene, opts, levels, frictionless) for b in (0, 1)]
-    light = model.light_many(np.column_stack(out))
-    cost = ((background + gain * light - data[:, None]) ** 2).sum(axis=0)
-    return [out[i] for i in np.argsort(cost)]
+    steps = np.geomspace(0.75, 1 / 0.75, max(opts.scan, 3) | 1)
+    swept = _sweep(fitted.copy(), steps, model, data, nearest, cx, cy, r_px, beta, scene, opts,
+                   levels, frictionless)
+    return [swept, fitted]
 
 
-def _sweep(theta, branches, steps, model, data, nearest, cx, cy, r_px, beta, scene, opts,
-           levels, frictionless):
-    """Gauss–Seidel sweeps of per-contact magnitude scans (see :func:`_fringe_search`)."""
+def _sweep(theta, steps, model, data, nearest, cx, cy, r_px, beta, scene, opts, levels,
+           frictionless):
+    """Gauss–Seidel sweeps of per-contact magnitude scans (see :func:`_gradient_start`)."""
     gain, background = levels
     h, w = model.shape
     d = 1 if frictionless else 2
-    diameter = 2 * r_px * scene.meters_per_pixel
     subs = []
     for c in range(beta.size):
         region = nearest == c
@@ -532,9 +557,7 @@ def _sweep(theta, branches, steps, model, data, nearest, cx, cy, r_px, beta, sce
         for c, sub in enumerate(subs):
             if sub is None:
                 continue
-            size = np.concatenate([theta[c * d] * steps] + [
-                pe.force_from_fringes(n, diameter, scene.fringe_value) * steps
-                for n in branches[c]])
+            size = theta[c * d] * steps
             if d == 2:
                 now = theta[c * d + 1] / theta[c * d] if theta[c * d] > 0 else 0.0
                 ratio = np.r_[now, scene.friction * np.linspace(-1, 1, opts.tangent_levels)]
@@ -585,8 +608,8 @@ def solve_grain(
     ``saturated``: bool mask of clipped pixels (default: image ≥ 1 − 0.5/255);
     ``edge``: the grain is known to be cut by a wall or border (flagged, unsolved);
     ``keep_model``: store the fitted model patch (NaN off the fitted pixels);
-    ``start``: (f_n, f_t) per contact (N) to start from instead of the G² start and
-    fringe-order search (NaN entries: 0, then the load balanced).
+    ``start``: (f_n, f_t) per contact (N) to start from instead of the gradient-map
+    start and sweep (NaN entries: 0, then the load balanced).
     Options default to the scene's preset.
     """
     opts = solve_options(scene if options is None else options)
@@ -632,7 +655,7 @@ def solve_grain(
     rough = _Problem(coarse, data, balance, fixed)
     levels = fixed or (gain0, lo_hi[0])
     if start is None:
-        searched = _fringe_search(coarse, data, patch, cx, cy, r_px, beta, scene, opts, levels,
+        searched = _gradient_start(coarse, data, patch, cx, cy, r_px, beta, scene, opts, levels,
                                   frictionless)
         starts = (searched + _scale_scan(coarse, data, searched[0], levels, opts))
         starts = starts[: max(opts.restarts, 1)]
@@ -640,33 +663,6 @@ def solve_grain(
         theta = pe.pack_forces(*start) if not frictionless else np.asarray(start[0], float)
         starts = [_balanced(np.nan_to_num(theta), beta, scene.friction, frictionless)]
     best = _descend(rough, starts, levels, fixed, scene, frictionless, opts)
-    # A misfit far above the noise means a wrong fringe branch: random multi-start.
-    rng = np.random.default_rng(0)
-    for _ in range(opts.escalations):
-        if np.sqrt(best[1] / n_pix) <= opts.misfit * levels[0]:
-            break
-        # around the best fit, around every start, and anywhere in 0.05–10 fringes
-        centres = [best[0][:m]] + starts
-        f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
-        anywhere = pe.pack_forces(np.full(k, f_1), 0.0) if not frictionless else np.full(k, f_1)
-        cand = []
-        for c in range(opts.candidates):
-            if c % 3 == 2:
-                factors = np.exp(rng.uniform(np.log(0.05), np.log(10.0), m))
-                centre = anywhere
-            else:
-                factors = np.exp(rng.uniform(-0.9, 0.9, m))
-                centre = centres[c % len(centres)]
-            if not frictionless:
-                factors[1::2] = factors[0::2]
-            cand.append(_balanced(centre * factors, beta, scene.friction, frictionless))
-        cand = np.column_stack(cand)
-        light = coarse.light_many(cand)
-        cost = ((levels[1] + levels[0] * light - data[:, None]) ** 2).sum(axis=0)
-        picks = [cand[:, i] for i in np.argsort(cost)[: max(opts.restarts, 1)]]
-        run = _descend(rough, picks, levels, fixed, scene, frictionless, opts)
-        if run[1] < best[1]:
-            best = run
     if coarse is not model:
         best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
                                     opts.max_iter, opts.ftol)

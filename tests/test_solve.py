@@ -53,9 +53,13 @@ def force_error(fit, f_n, f_t):
     return np.hypot(fit.f_n - f_n, fit.f_t - f_t) / np.hypot(f_n, f_t)
 
 
-@pytest.mark.parametrize("fringes", [0.3, 1.0, 3.0])
-def test_noise_free_grains_are_recovered_or_flagged(fringes):
-    """Exact answers for most random loads; a wrong fringe branch is flagged poor_fit."""
+@pytest.mark.parametrize("fringes, need", [(0.3, 4), (1.0, 4), (3.0, 4), (6.0, 4), (8.0, 1)])
+def test_noise_free_grains_are_recovered_or_flagged(fringes, need):
+    """Exact answers for random loads up to 6 fringes; a wrong fringe branch is flagged poor_fit.
+
+    At 8 fringes (r = 30 px: fringes near the contacts far below the pixel) the gradient-map
+    start is not always close enough; those grains must be flagged, never reported.
+    """
     rng = np.random.default_rng(int(fringes * 10))
     scene = make_scene()
     exact = 0
@@ -69,7 +73,7 @@ def test_noise_free_grains_are_recovered_or_flagged(fringes):
             assert fit.flag == "" and fit.converged and fit.residual < 1e-3
             assert np.all(np.isfinite(fit.f_n_err))
         exact += good
-    assert exact >= 2  # isolated grains; in a frame, reciprocity covers a wrong branch
+    assert exact >= need  # isolated grains; in a frame, reciprocity covers a wrong branch
 
 
 def test_camera_noise_and_blur_with_fitted_levels():
@@ -185,7 +189,7 @@ def test_tiny_and_huge_disks(r_px):
 
 
 def test_presets_come_from_the_scene():
-    assert solve.solve_options(make_scene(preset="fast")).oversample == 1
+    assert solve.solve_options(make_scene(preset="fast")).stride == 2
     assert solve.solve_options("accurate").restarts > solve.solve_options("balanced").restarts
     with pytest.raises(ValueError, match="preset"):
         solve.solve_options("best")
