@@ -75,14 +75,16 @@ class SolveOptions:
     start; restarts: starts screened by short LM runs (the swept and the
     gradient-map start, then minima of a ±25 % scale scan); screen_iter: iterations
     of those runs; misfit: RMS misfit (× gain) above which a fit is ``poor_fit``;
-    start_fringes: uniform loads (fringes) the gradient-map fit of the start runs from;
+    start_fringes: uniform loads (fringes) the gradient-map fit of the start runs from
+    (``screen_iter`` iterations each, the best ``start_keep`` continued);
     scan: levels of the per-contact ±25 % scan and (4/3×) of the scale scan;
     sweeps: Gauss–Seidel sweeps of the per-contact scan; tangent_levels: f_t/f_n
     levels added to that scan;
     rim_px: rim band excluded (px); contact_px, contact_frac: excluded disc around
     each contact point, radius max(contact_px, contact_frac·r) (px);
     balance_weight: weight of the balance rows (fractions of full scale per f_1,
-    times √n); ftol: relative cost decrease that ends a run; max_saturated:
+    times √n); ftol: relative cost decrease that ends a run (coarse_ftol, if larger,
+    for the pixel-centre continuation that the sub-pixel polish follows); max_saturated:
     largest fraction of saturated pixels still fitted (they are left out);
     min_pixels: fewest pixels a grain needs; max_cond: condition number above
     which a fit is flagged ``ill_conditioned`` (forces kept, with their errors);
@@ -110,11 +112,13 @@ class SolveOptions:
     min_pixels: int = 20
     max_cond: float = 1e6
     network_rounds: int = 2
+    start_keep: int = 2
+    coarse_ftol: float = 1e-3
 
 
 PRESETS = {
     "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, restarts=1, scan=12, sweeps=1,
-                         start_fringes=(1.0, 4.0, 12.0)),
+                         start_fringes=(1.0, 4.0, 12.0), start_keep=3, coarse_ftol=0.0),
     "balanced": SolveOptions(),
     "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, sweeps=3,
                              ftol=1e-12),
@@ -165,7 +169,7 @@ class GrainModel:
     """
 
     def __init__(self, shape, cx, cy, r_px, beta, sample, *, scene: Scene, oversample: int,
-                 frictionless: bool):
+                 frictionless: bool, parent: GrainModel | None = None):
         self.shape = shape
         self.oversample = oversample
         self.blur_px = scene.blur_px
@@ -195,18 +199,38 @@ class GrainModel:
                              (lr.size, oversample, oversample))
         sy = np.broadcast_to((lr - cy)[:, None, None] + off[None, :, None],
                              (lr.size, oversample, oversample))
-        inside = sx**2 + sy**2 < r_px**2
-        owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
-        mpp = scene.meters_per_pixel
-        a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
-        if frictionless:
-            a, b = a[:, 0::2], b[:, 0::2]
+        pos = None
+        if parent is not None and parent.oversample == oversample:
+            pos = np.searchsorted(parent._light_idx, light_idx)
+            if pos.size and (pos[-1] >= parent._light_idx.size
+                             or not np.array_equal(parent._light_idx[pos], light_idx)):
+                pos = None
+        if pos is not None:
+            # A subset of the parent's pixels: its basis rows, in the same order.
+            new_of = np.full(parent._light_idx.size, -1)
+            new_of[pos] = np.arange(light_idx.size)
+            keep = new_of[parent._owner] >= 0
+            owner = new_of[parent._owner[keep]]
+            a, b = parent.a[keep], parent.b[keep]
+        else:
+            inside = sx**2 + sy**2 < r_px**2
+            owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
+            mpp = scene.meters_per_pixel
+            a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
+            if frictionless:
+                a, b = a[:, 0::2], b[:, 0::2]
+        self._light_idx, self._owner = light_idx, owner
         self.a, self.b = np.ascontiguousarray(a), np.ascontiguousarray(b)
         n_in = owner.size
         self.average = sp.csr_matrix(
             (np.full(n_in, 1.0 / oversample**2), (owner, np.arange(n_in))), shape=(lr.size, n_in)
         )
         self.fraction = np.asarray(self.average.sum(axis=1)).ravel()
+        # Jacobian at the pixels = [avg·diag(w_a) | avg·diag(w_b)] @ [A; B]: one sparse
+        # product whose values (one per column) are refilled at each evaluation.
+        self._ab = np.ascontiguousarray(np.vstack((self.a, self.b)))
+        self._avg_ab = sp.hstack((self.average, self.average), format="csr")
+        self._avg_ab_col = self._avg_ab.indices.copy()
 
     def _blur(self, values: np.ndarray) -> np.ndarray:
         """Blur light-pixel values (n_light, C) on the patch, return them at the samples."""
@@ -225,13 +249,21 @@ class GrainModel:
     def light(self, theta: np.ndarray, jac: bool = True):
         """(light (n,), J (n, m) or None) at the fitted pixels for forces θ (N)."""
         if jac:
-            value, jacobian = pe.intensity_jacobian(
-                self.a, self.b, theta, self.fringe_value, self.polariscope
-            )
-            stacked = np.column_stack((value, jacobian))
+            # pe.intensity_jacobian: ∂I/∂θ = w (a A + 4 b B), w = ±π sin(2πN) / (Δ f_σ).
+            a, b = self.a @ theta, self.b @ theta
+            delta = np.hypot(a, 2.0 * b)
+            phase = np.pi * delta / self.fringe_value
+            light = np.sin(phase) ** 2
+            value = light if self.polariscope == "dark" else 1.0 - light
+            sign = np.pi if self.polariscope == "dark" else -np.pi
+            w = np.where(delta > 0, sign * np.sin(2.0 * phase)
+                         / (np.where(delta > 0, delta, 1.0) * self.fringe_value), 0.0)
+            weights = np.concatenate((w * a, 4.0 * w * b)) / self.oversample**2
+            self._avg_ab.data = weights[self._avg_ab_col]
+            pixels = np.column_stack((self.average @ value, self._avg_ab @ self._ab))
         else:
             stacked = pe.intensity_from_order(self.order(theta), self.polariscope)[:, None]
-        pixels = self.average @ stacked
+            pixels = self.average @ stacked
         pixels[:, 0] -= self.outside * self.fraction
         out = self._blur(pixels)
         return self.outside + out[:, 0], (out[:, 1:] if jac else None)
@@ -320,6 +352,8 @@ def _project(theta: np.ndarray, mu: float, frictionless: bool) -> np.ndarray:
     if frictionless:
         return np.maximum(theta, 0.0)
     n, t = theta[0::2].copy(), theta[1::2].copy()
+    if (np.abs(t) <= mu * n).all():  # inside every cone already (the usual case)
+        return theta.copy()
     out = (np.abs(t) > mu * n) & (mu * np.abs(t) > -n)
     s = (n[out] + mu * np.abs(t[out])) / (1.0 + mu * mu)
     n[out], t[out] = s, mu * s * np.sign(t[out])
@@ -382,10 +416,13 @@ def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
     for _ in range(max_iter):
         grad = j.T @ r
         hess = j.T @ j
-        diag = np.maximum(np.diag(hess), 1e-12 * max(np.diag(hess).max(), 1e-300))
+        h_diag = hess.diagonal().copy()
+        diag = np.maximum(h_diag, 1e-12 * max(h_diag.max(), 1e-300))
         while True:
+            damped = hess.copy()
+            damped.flat[:: hess.shape[0] + 1] = h_diag + lam * diag
             try:
-                step = np.linalg.solve(hess + lam * np.diag(diag), -grad)
+                step = np.linalg.solve(damped, -grad)
             except np.linalg.LinAlgError:
                 step = np.zeros_like(p)
             trial = project(p + step)
@@ -444,6 +481,10 @@ class _GradientMap:
         self.ay, self.by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
         self.fringe_value, self.blur_px = scene.fringe_value, scene.blur_px
         self.m = self.a.shape[1]
+        # All six bases in one (6, n, m) stack: one product per evaluation.
+        self._stack = np.ascontiguousarray(
+            np.stack((self.a, self.b, self.ax, self.ay, self.bx, self.by)))
+        self._flat = self._stack.reshape(-1, self.m)
 
     def _power(self, fx, fy):
         """Mean squared central-difference gradient of a plane fringe wave, and its derivatives.
@@ -453,35 +494,41 @@ class _GradientMap:
         aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²)).
         Returns (G, ∂G/∂fx, ∂G/∂fy).
         """
-        cx, cy = np.cos(0.5 * np.pi * fx) ** 2, np.cos(0.5 * np.pi * fy) ** 2
-        qx, qy = np.sin(2 * np.pi * fx) ** 2, np.sin(2 * np.pi * fy) ** 2
+        sx, cx1 = np.sin(np.pi * fx), np.cos(np.pi * fx)
+        sy, cy1 = np.sin(np.pi * fy), np.cos(np.pi * fy)
+        cx, cy = 0.5 * (1.0 + cx1), 0.5 * (1.0 + cy1)  # cos²(πf/2)
+        s2x, s2y = 2.0 * sx * cx1, 2.0 * sy * cy1  # sin 2πf
+        qx, qy = s2x * s2x, s2y * s2y
         ax, ay = fx - np.round(fx), fy - np.round(fy)
         k = 4.0 * np.pi**2 * self.blur_px**2
-        e = (0.125 * cx * cy) * np.exp(-k * (ax * ax + ay * ay))  # 0.5π²/(4π²) = 1/8
-        g = e * (qx + qy)
-        gx = e * (-0.5 * np.pi * np.sin(np.pi * fx) / np.maximum(cx, 1e-300) * (qx + qy)
-                  * (cx > 1e-300) + 2 * np.pi * np.sin(4 * np.pi * fx) - 2 * k * ax * (qx + qy))
-        gy = e * (-0.5 * np.pi * np.sin(np.pi * fy) / np.maximum(cy, 1e-300) * (qx + qy)
-                  * (cy > 1e-300) + 2 * np.pi * np.sin(4 * np.pi * fy) - 2 * k * ay * (qx + qy))
+        e0 = 0.125 * np.exp(-k * (ax * ax + ay * ay))  # 0.5π²/(4π²) = 1/8
+        q = qx + qy
+        e = e0 * cx * cy
+        g = e * q
+        # d cos²(πf/2)/df = −(π/2) sin πf; sin 4πf = 2 sin 2πf cos 2πf
+        gx = e0 * cy * (-0.5 * np.pi * sx * q) + e * (4 * np.pi * s2x * (cx1 * cx1 - sx * sx)
+                                                     - 2 * k * ax * q)
+        gy = e0 * cx * (-0.5 * np.pi * sy * q) + e * (4 * np.pi * s2y * (cy1 * cy1 - sy * sy)
+                                                     - 2 * k * ay * q)
         return g, gx, gy
 
     def __call__(self, theta, jac=True):
         """(residual, Jacobian) of the modelled minus the measured squared gradient."""
-        a, b = self.a @ theta, self.b @ theta
+        a, b, ax, ay, bx, by = (self._flat @ theta).reshape(6, -1)
         n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
-        ax, bx, ay, by = self.ax @ theta, self.bx @ theta, self.ay @ theta, self.by @ theta
         gx, gy = (a * ax + 4.0 * b * bx) / n, (a * ay + 4.0 * b * by) / n
         fx, fy = gx / self.fringe_value, gy / self.fringe_value
         power, px, py = self._power(fx, fy)
         r = power - self.data
         if not jac:
             return r, None
-        dn = (a[:, None] * self.a + 4.0 * b[:, None] * self.b) / n[:, None]
-        dgx = (ax[:, None] * self.a + a[:, None] * self.ax + 4.0 * (bx[:, None] * self.b
-               + b[:, None] * self.bx) - gx[:, None] * dn) / n[:, None]
-        dgy = (ay[:, None] * self.a + a[:, None] * self.ay + 4.0 * (by[:, None] * self.b
-               + b[:, None] * self.by) - gy[:, None] * dn) / n[:, None]
-        return r, (px[:, None] * dgx + py[:, None] * dgy) / self.fringe_value
+        # ∂G/∂θ = (px ∂gx + py ∂gy)/f_σ with ∂g = (∂(a a' + 4 b b') − g ∂n)/n, ∂n = (a A + 4 b B)/n,
+        # collected as one weighted sum of the six bases.
+        s = (px * gx + py * gy) / n
+        scale = 1.0 / (n * self.fringe_value)
+        coef = np.stack((px * ax + py * ay - s * a, 4.0 * (px * bx + py * by - s * b),
+                         px * a, py * a, 4.0 * px * b, 4.0 * py * b)) * scale
+        return r, np.einsum("kn,knm->nm", coef, self._stack, optimize=False)
 
 
 def _balanced(theta, beta, mu, frictionless):
@@ -491,8 +538,12 @@ def _balanced(theta, beta, mu, frictionless):
     return _project(theta, mu, frictionless)
 
 
-def _descend(problem, starts, levels, fixed, scene, frictionless, opts):
-    """Short LM runs from every start, then the best one continued to convergence."""
+def _descend(problem, starts, levels, fixed, scene, frictionless, opts, ftol=None):
+    """Short LM runs from every start, then the best one continued to convergence.
+
+    ``ftol``: the continuation's tolerance (default ``opts.ftol``; looser when a polish
+    on the full model follows).
+    """
     runs = [_levenberg_marquardt(problem, s if fixed else np.concatenate((s, levels)),
                                  scene.friction, frictionless,
                                  opts.screen_iter if len(starts) > 1 else opts.max_iter,
@@ -500,7 +551,7 @@ def _descend(problem, starts, levels, fixed, scene, frictionless, opts):
     best = min(runs, key=lambda run: run[1])
     if not best[4]:
         best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
-                                    opts.max_iter, opts.ftol)
+                                    opts.max_iter, opts.ftol if ftol is None else ftol)
     return best
 
 
@@ -508,8 +559,9 @@ def _gradient_start(model, data, patch, cx, cy, r_px, beta, scene, opts, levels,
     """Starts θ (N), best first: a fit of the squared image gradient, then a magnitude sweep.
 
     :class:`_GradientMap` is fitted by LM from uniform balanced loads of
-    ``opts.start_fringes`` fringes (the lowest misfit kept; a uniform 1-fringe load where
-    the map has too few pixels);
+    ``opts.start_fringes`` fringes: ``opts.screen_iter`` iterations from each, the
+    ``opts.start_keep`` lowest misfits continued and the lowest kept (a uniform 1-fringe
+    load where the map has too few pixels);
     then each contact's magnitude is scanned within ±25 % on the fitted pixels nearest
     it, the others held (:func:`_sweep`, ``opts.sweeps`` Gauss–Seidel sweeps).
     Returns (swept, gradient fit).
@@ -518,15 +570,26 @@ def _gradient_start(model, data, patch, cx, cy, r_px, beta, scene, opts, levels,
     diameter = 2 * r_px * scene.meters_per_pixel
     f_1 = pe.force_from_fringes(1.0, diameter, scene.fringe_value)
     gmap = _GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
-    best = None
-    for fringes in opts.start_fringes if gmap.data.size > gmap.m else (1.0,):
+    iters = min(opts.max_iter, 20)
+    if gmap.data.size <= gmap.m:
         theta = np.zeros(beta.size * d)
-        theta[0::d] = fringes * f_1
-        theta = _balanced(theta, beta, scene.friction, frictionless)
-        run = (theta, 0.0) if gmap.data.size <= gmap.m else _levenberg_marquardt(
-            gmap, theta, scene.friction, frictionless, min(opts.max_iter, 20), 1e-6)
-        if best is None or run[1] < best[1]:
-            best = run
+        theta[0::d] = f_1
+        best = (_balanced(theta, beta, scene.friction, frictionless), 0.0)
+    else:
+        # Short runs from every uniform load; only the best few are continued.
+        runs = []
+        screen = iters if opts.start_keep >= len(opts.start_fringes) else opts.screen_iter
+        for fringes in opts.start_fringes:
+            theta = np.zeros(beta.size * d)
+            theta[0::d] = fringes * f_1
+            theta = _balanced(theta, beta, scene.friction, frictionless)
+            runs.append(_levenberg_marquardt(gmap, theta, scene.friction, frictionless,
+                                             min(screen, iters), 1e-6))
+        runs.sort(key=lambda run: run[1])
+        kept = [run if run[4] or screen >= iters else _levenberg_marquardt(
+            gmap, run[0], scene.friction, frictionless, iters - screen, 1e-6)
+            for run in runs[: max(opts.start_keep, 1)]]
+        best = min(kept, key=lambda run: run[1])
     fitted = _balanced(best[0], beta, scene.friction, frictionless)
     h, w = model.shape
     rows, cols = np.divmod(model.sample_idx, w)
@@ -552,7 +615,7 @@ def _sweep(theta, steps, model, data, nearest, cx, cy, r_px, beta, scene, opts, 
         mask[model.sample_idx[region]] = True
         subs.append(None if region.sum() < 4 else GrainModel(
             model.shape, cx, cy, r_px, beta, mask.reshape(h, w), scene=scene,
-            oversample=model.oversample, frictionless=frictionless))
+            oversample=model.oversample, frictionless=frictionless, parent=model))
     for _ in range(opts.sweeps):
         for c, sub in enumerate(subs):
             if sub is None:
@@ -657,12 +720,15 @@ def solve_grain(
     if start is None:
         searched = _gradient_start(coarse, data, patch, cx, cy, r_px, beta, scene, opts, levels,
                                   frictionless)
-        starts = (searched + _scale_scan(coarse, data, searched[0], levels, opts))
-        starts = starts[: max(opts.restarts, 1)]
+        if len(searched) < opts.restarts:  # the scale scan only adds starts beyond these
+            searched = searched + _scale_scan(coarse, data, searched[0], levels, opts)
+        starts = searched[: max(opts.restarts, 1)]
     else:
         theta = pe.pack_forces(*start) if not frictionless else np.asarray(start[0], float)
         starts = [_balanced(np.nan_to_num(theta), beta, scene.friction, frictionless)]
-    best = _descend(rough, starts, levels, fixed, scene, frictionless, opts)
+    # The pixel-centre fit only has to land in the full model's basin: looser tolerance.
+    best = _descend(rough, starts, levels, fixed, scene, frictionless, opts,
+                    ftol=None if coarse is model else max(opts.ftol, opts.coarse_ftol))
     if coarse is not model:
         best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
                                     opts.max_iter, opts.ftol)

@@ -263,3 +263,70 @@ def test_executors_give_identical_results(packed_frame):
         _, parallel = solve.solve_frame(image, frame.grains, geometry, scene, executor=pool,
                                         **kwargs)
     pd.testing.assert_frame_equal(serial, parallel, check_exact=True)
+
+
+@pytest.mark.parametrize("polariscope", ["dark", "bright"])
+def test_grain_model_jacobian_matches_the_reference_and_finite_differences(polariscope):
+    """The fused Jacobian of GrainModel.light equals pe.intensity_jacobian's, and finite steps."""
+    import dataclasses
+
+    rng = np.random.default_rng(3)
+    scene = dataclasses.replace(make_scene(blur=0.7), polariscope=polariscope)
+    beta, f_n, f_t = balanced_load(rng, 4, 2.0, 30)
+    shape, cx, cy = (78, 78), 38.3, 37.8
+    opts = solve.solve_options(scene)
+    sample = solve._sample_mask(shape, cx, cy, 30, beta, opts)
+    model = solve.GrainModel(shape, cx, cy, 30, beta, sample, scene=scene, oversample=2,
+                             frictionless=False)
+    theta = pe.pack_forces(f_n, f_t)
+    value, jac = model.light(theta)
+    ref_v, ref_j = pe.intensity_jacobian(model.a, model.b, theta, FS, polariscope)
+    pix = model.average @ np.column_stack((ref_v, ref_j))
+    pix[:, 0] -= model.outside * model.fraction
+    ref = model._blur(pix)
+    np.testing.assert_allclose(value, model.outside + ref[:, 0], atol=1e-12)
+    np.testing.assert_allclose(jac, ref[:, 1:], atol=1e-9 * np.abs(ref[:, 1:]).max())
+    np.testing.assert_allclose(model.light(theta, jac=False)[0], value, atol=1e-12)
+    h = 1e-6 * np.abs(theta).max()
+    for col in range(theta.size):
+        step = np.zeros_like(theta)
+        step[col] = h
+        fd = (model.light(theta + step, False)[0] - model.light(theta - step, False)[0]) / (2 * h)
+        np.testing.assert_allclose(jac[:, col], fd, atol=1e-5 * np.abs(jac).max())
+
+
+def test_sub_model_reuses_the_parents_basis_exactly(monkeypatch):
+    rng = np.random.default_rng(4)
+    scene = make_scene(blur=0.7)
+    beta, f_n, f_t = balanced_load(rng, 3, 1.5, 30)
+    shape, cx, cy = (78, 78), 38.3, 37.8
+    sample = solve._sample_mask(shape, cx, cy, 30, beta, solve.solve_options(scene))
+    kw = dict(scene=scene, oversample=1, frictionless=False)
+    parent = solve.GrainModel(shape, cx, cy, 30, beta, sample, **kw)
+    part = sample & (np.arange(shape[1])[None, :] < cx)
+    direct = solve.GrainModel(shape, cx, cy, 30, beta, part, **kw)
+    with monkeypatch.context() as m:  # the basis must come from the parent, not be recomputed
+        m.setattr(pe, "difference_basis", None)
+        shared = solve.GrainModel(shape, cx, cy, 30, beta, part, parent=parent, **kw)
+    np.testing.assert_array_equal(shared.a, direct.a)
+    np.testing.assert_array_equal(shared.b, direct.b)
+    thetas = np.stack([pe.pack_forces(f_n, f_t) * s for s in (0.8, 1.0, 1.2)], axis=1)
+    np.testing.assert_array_equal(shared.light_many(thetas), direct.light_many(thetas))
+
+
+def test_gradient_map_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(5)
+    scene = make_scene(blur=0.7)
+    beta, f_n, f_t = balanced_load(rng, 4, 3.0, 30)
+    image, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=Camera(), seed=1)
+    gmap = solve._GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
+                              (0.9, 0.04), False)
+    theta = pe.pack_forces(f_n, f_t)
+    r, jac = gmap(theta)
+    np.testing.assert_allclose(gmap(theta, jac=False)[0], r)
+    h = 1e-6 * np.abs(theta).max()
+    for col in range(theta.size):
+        step = np.zeros_like(theta)
+        step[col] = h
+        fd = (gmap(theta + step, False)[0] - gmap(theta - step, False)[0]) / (2 * h)
+        np.testing.assert_allclose(jac[:, col], fd, atol=1e-4 * np.abs(jac).max())
