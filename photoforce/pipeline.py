@@ -29,6 +29,7 @@ from photoforce import correlation, detect, io, solve, stress, theory, track
 from photoforce.config import Scene
 from photoforce.executor import Executor, SerialExecutor
 from photoforce.store import read_store, write_store
+from photoforce.tables import WALL
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def process_frame(frame: io.Frame, scene: Scene, out_dir: Path, executor: Execut
         "status": "ok",
         "message": "",
         "n_grains": len(grains),
-        "n_contacts": int((contacts["j"] != -1).sum() // 2 + (contacts["j"] == -1).sum()),
+        "n_contacts": int((contacts["j"] != WALL).sum() // 2 + (contacts["j"] == WALL).sum()),
         "n_flagged": int((grains["flag"] != "").sum()),
         "gamma": float(row.get("gamma", np.nan)),
         "tau": float(row.get("tau", np.nan)),
