@@ -69,17 +69,19 @@ class SolveOptions:
     """Choices of the per-grain fit; :data:`PRESETS` holds the named trade-offs.
 
     oversample: sub-pixel samples per axis of the model (the renderer uses 2; the
-    search and screening use 1, the final LM polish this);
+    start and screening use 1, the final LM polish this);
     stride: keep every ``stride``-th pixel row and column; max_pixels: raise the
     stride until at most this many pixels are fitted; max_iter: LM iterations per
-    start; restarts: starts screened by short LM runs (the swept and the
-    gradient-map start, then minima of a ±25 % scale scan); screen_iter: iterations
-    of those runs; misfit: RMS misfit (× gain) above which a fit is ``poor_fit``;
-    start_fringes: uniform loads (fringes) the gradient-map fit of the start runs from
-    (``screen_iter`` iterations each, the best ``start_keep`` continued);
-    scan: levels of the per-contact ±25 % scan and (4/3×) of the scale scan;
-    sweeps: Gauss–Seidel sweeps of the per-contact scan; tangent_levels: f_t/f_n
-    levels added to that scan;
+    start; restarts: starts screened by short LM runs (the gradient-map start, then
+    minima of a ±25 % scale scan along it, ``scan``·4/3 levels); screen_iter:
+    iterations of those runs; misfit: RMS misfit (× gain) above which a fit is
+    ``poor_fit`` (and the rescue is tried first); :func:`solve_frame` lowers it to
+    ``misfit_noise`` × the frame's median misfit, not below ``misfit_floor``;
+    start_fringes, start_levels: range (fringes) and number of the uniform loads scanned
+    for the gradient-map fit, which runs from the ``start_keep`` best of them
+    (``start_iter`` iterations, tolerance ``start_ftol``);
+    rescue_rounds, rescue_keep: per-contact perturbation rounds of the rescue of a
+    poor fit and the starts it hands on (:func:`_rescue_starts`; 0 rounds: no rescue);
     rim_px: rim band excluded (px); contact_px, contact_frac: excluded disc around
     each contact point, radius max(contact_px, contact_frac·r) (px);
     balance_weight: weight of the balance rows (fractions of full scale per f_1,
@@ -96,13 +98,14 @@ class SolveOptions:
     stride: int = 1
     max_pixels: int = 6000
     max_iter: int = 30
-    restarts: int = 2
+    restarts: int = 1
     screen_iter: int = 6
     misfit: float = 0.06
-    start_fringes: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0, 16.0)
+    start_fringes: tuple[float, float] = (0.3, 20.0)
+    start_levels: int = 24
+    start_iter: int = 20
+    start_ftol: float = 1e-3
     scan: int = 20
-    sweeps: int = 2
-    tangent_levels: int = 0
     rim_px: float = 1.5
     contact_px: float = 3.0
     contact_frac: float = 0.1
@@ -112,16 +115,20 @@ class SolveOptions:
     min_pixels: int = 20
     max_cond: float = 1e6
     network_rounds: int = 2
-    start_keep: int = 2
+    start_keep: int = 1
     coarse_ftol: float = 1e-3
+    rescue_rounds: int = 2
+    rescue_keep: int = 3
+    misfit_noise: float = 3.0
+    misfit_floor: float = 0.02
 
 
 PRESETS = {
-    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, restarts=1, scan=12, sweeps=1,
-                         start_fringes=(1.0, 4.0, 12.0), start_keep=3, coarse_ftol=0.0),
+    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, coarse_ftol=0.0,
+                         rescue_rounds=1, rescue_keep=2),
     "balanced": SolveOptions(),
-    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, sweeps=3,
-                             ftol=1e-12),
+    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, start_keep=2,
+                             ftol=1e-12, rescue_rounds=3),
 }
 
 
@@ -453,8 +460,7 @@ class _GradientMap:
     (normalised convolution over the fitted pixels), at every ``stride``-th pixel.
     """
 
-    def __init__(self, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless,
-                 smooth_px=1.5, stride=2):
+    def __init__(self, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless, stride=2):
         gain, background = levels
         h, w = patch.shape
         rows, cols = np.mgrid[0:h, 0:w]
@@ -463,10 +469,10 @@ class _GradientMap:
                             dataclasses.replace(opts, stride=1, max_pixels=10**9,
                                                 rim_px=opts.rim_px + 1.0,
                                                 contact_px=opts.contact_px + 1.0))
-        num = gaussian_blur(np.where(mask, gx * gx + gy * gy, 0.0), smooth_px)
-        den = gaussian_blur(mask.astype(float), smooth_px)
-        sel = mask & (rows % stride == 0) & (cols % stride == 0) & (den > 0.3)
-        self.data = num[sel] / den[sel]
+        light = np.clip((patch - background) / gain, 0.0, 1.0)
+        sel = mask & (rows % stride == 0) & (cols % stride == 0)
+        self.data = (gx * gx + gy * gy)[sel]
+        self.phase = 4.0 * light[sel] * (1.0 - light[sel])  # A² sin²(2πN) at full contrast
         mpp, radius, step = scene.meters_per_pixel, r_px * scene.meters_per_pixel, 0.25
         x, y = (cols[sel] - cx) * mpp, (rows[sel] - cy) * mpp
 
@@ -510,7 +516,25 @@ class _GradientMap:
                                                      - 2 * k * ax * q)
         gy = e0 * cx * (-0.5 * np.pi * sy * q) + e * (4 * np.pi * s2y * (cy1 * cy1 - sy * sy)
                                                      - 2 * k * ay * q)
-        return g, gx, gy
+        # At the pixel's phase: G = ¼ q (A² − 1 + 4I(1 − I)) = 2g + ¼ q (4I(1 − I) − 1).
+        u = 0.25 * (self.phase - 1.0)
+        return (2 * g + u * q, 2 * gx + u * 4 * np.pi * s2x * (cx1 * cx1 - sx * sx),
+                2 * gy + u * 4 * np.pi * s2y * (cy1 * cy1 - sy * sy))
+
+    def line_cost(self, theta, direction, steps):
+        """Misfit Σr² at θ + t·direction for each t of ``steps`` (two basis products)."""
+        base = (self._flat @ theta).reshape(6, 1, -1)
+        slope = (self._flat @ direction).reshape(6, 1, -1)
+        a, b, ax, ay, bx, by = base + np.asarray(steps, float)[None, :, None] * slope
+        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
+        fx = (a * ax + 4.0 * b * bx) / (n * self.fringe_value)
+        fy = (a * ay + 4.0 * b * by) / (n * self.fringe_value)
+        phase, self.phase = self.phase, self.phase[None, :]
+        try:
+            power = self._power(fx, fy)[0]
+        finally:
+            self.phase = phase
+        return ((power - self.data[None, :]) ** 2).sum(axis=1)
 
     def __call__(self, theta, jac=True):
         """(residual, Jacobian) of the modelled minus the measured squared gradient."""
@@ -555,96 +579,109 @@ def _descend(problem, starts, levels, fixed, scene, frictionless, opts, ftol=Non
     return best
 
 
-def _gradient_start(model, data, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
-    """Starts θ (N), best first: a fit of the squared image gradient, then a magnitude sweep.
+def _uniform_scan(gmap, beta, f_1, scene, opts, frictionless, interior=False):
+    """Uniform balanced loads s·θ₁ at the local minima of the map's misfit along s, best first.
 
-    :class:`_GradientMap` is fitted by LM from uniform balanced loads of
-    ``opts.start_fringes`` fringes: ``opts.screen_iter`` iterations from each, the
-    ``opts.start_keep`` lowest misfits continued and the lowest kept (a uniform 1-fringe
-    load where the map has too few pixels);
-    then each contact's magnitude is scanned within ±25 % on the fitted pixels nearest
-    it, the others held (:func:`_sweep`, ``opts.sweeps`` Gauss–Seidel sweeps).
-    Returns (swept, gradient fit).
+    s spans ``opts.start_fringes`` (fringes at the grain's diameter) in
+    ``opts.start_levels`` geometric steps; the scan costs one basis product (the
+    map's frequencies scale with s).
     """
     d = 1 if frictionless else 2
-    diameter = 2 * r_px * scene.meters_per_pixel
-    f_1 = pe.force_from_fringes(1.0, diameter, scene.fringe_value)
+    unit = np.zeros(beta.size * d)
+    unit[0::d] = f_1
+    unit = _balanced(unit, beta, scene.friction, frictionless)
+    scales = np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
+    cost = gmap.line_cost(np.zeros_like(unit), unit, scales)
+    inner = np.r_[not interior, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
+    return [unit * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
+
+
+def _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
+    """The gradient map of a grain and the start it gives, θ (N).
+
+    :class:`_GradientMap` is fitted by LM (``opts.start_iter`` iterations, tolerance
+    ``opts.start_ftol``) from the ``opts.start_keep`` best uniform loads of
+    :func:`_uniform_scan`, the lowest misfit kept (a uniform 1-fringe load where the
+    map has too few pixels). Returns (map, fitted θ, unbalanced).
+    """
+    d = 1 if frictionless else 2
+    f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
     gmap = _GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
-    iters = min(opts.max_iter, 20)
     if gmap.data.size <= gmap.m:
         theta = np.zeros(beta.size * d)
         theta[0::d] = f_1
-        best = (_balanced(theta, beta, scene.friction, frictionless), 0.0)
-    else:
-        # Short runs from every uniform load; only the best few are continued.
-        runs = []
-        screen = iters if opts.start_keep >= len(opts.start_fringes) else opts.screen_iter
-        for fringes in opts.start_fringes:
-            theta = np.zeros(beta.size * d)
-            theta[0::d] = fringes * f_1
-            theta = _balanced(theta, beta, scene.friction, frictionless)
-            runs.append(_levenberg_marquardt(gmap, theta, scene.friction, frictionless,
-                                             min(screen, iters), 1e-6))
-        runs.sort(key=lambda run: run[1])
-        kept = [run if run[4] or screen >= iters else _levenberg_marquardt(
-            gmap, run[0], scene.friction, frictionless, iters - screen, 1e-6)
-            for run in runs[: max(opts.start_keep, 1)]]
-        best = min(kept, key=lambda run: run[1])
-    fitted = _balanced(best[0], beta, scene.friction, frictionless)
-    h, w = model.shape
-    rows, cols = np.divmod(model.sample_idx, w)
-    dist = np.stack([np.hypot(rows - (cy + r_px * np.sin(b)), cols - (cx + r_px * np.cos(b)))
-                     for b in beta])
-    nearest = np.where(dist.min(axis=0) < 0.45 * r_px, dist.argmin(axis=0), -1)
-    steps = np.geomspace(0.75, 1 / 0.75, max(opts.scan, 3) | 1)
-    swept = _sweep(fitted.copy(), steps, model, data, nearest, cx, cy, r_px, beta, scene, opts,
-                   levels, frictionless)
-    return [swept, fitted]
+        return gmap, _balanced(theta, beta, scene.friction, frictionless)
+    starts = _uniform_scan(gmap, beta, f_1, scene, opts, frictionless)[: max(opts.start_keep, 1)]
+    runs = [_levenberg_marquardt(gmap, s, scene.friction, frictionless,
+                                 min(opts.max_iter, opts.start_iter), opts.start_ftol)
+            for s in starts]
+    return gmap, min(runs, key=lambda run: run[1])[0]
 
 
-def _sweep(theta, steps, model, data, nearest, cx, cy, r_px, beta, scene, opts, levels,
-           frictionless):
-    """Gauss–Seidel sweeps of per-contact magnitude scans (see :func:`_gradient_start`)."""
-    gain, background = levels
-    h, w = model.shape
+def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
+    """Starts θ (N) for a grain whose first fit failed: other minima of the gradient map.
+
+    From the map's first fit ``first`` and from the best uniform load of
+    :func:`_uniform_scan`, ``opts.rescue_rounds`` Gauss–Seidel sweeps of global
+    one-contact scans (each contact's f_n over ``opts.start_fringes`` in
+    ``opts.start_levels`` steps, its f_t/f_n kept, the others held; the map's misfit
+    along such a line costs two basis products), then the map refitted by LM as in
+    :func:`_gradient_start`. A weak contact beside a strong one, or a grain past ~6
+    fringes where the map aliases and blur erases the gradient, sits in such a second
+    minimum. Returns the ``opts.rescue_keep`` lowest distinct minima (a quarter fringe
+    apart, and from ``first``), balanced.
+    """
     d = 1 if frictionless else 2
-    subs = []
-    for c in range(beta.size):
-        region = nearest == c
-        mask = np.zeros(h * w, bool)
-        mask[model.sample_idx[region]] = True
-        subs.append(None if region.sum() < 4 else GrainModel(
-            model.shape, cx, cy, r_px, beta, mask.reshape(h, w), scene=scene,
-            oversample=model.oversample, frictionless=frictionless, parent=model))
-    for _ in range(opts.sweeps):
-        for c, sub in enumerate(subs):
-            if sub is None:
-                continue
-            size = theta[c * d] * steps
-            if d == 2:
-                now = theta[c * d + 1] / theta[c * d] if theta[c * d] > 0 else 0.0
-                ratio = np.r_[now, scene.friction * np.linspace(-1, 1, opts.tangent_levels)]
-                size, ratio = (v.ravel() for v in np.meshgrid(size, ratio))
-            thetas = np.repeat(theta[:, None], size.size, axis=1)
-            thetas[c * d] = size
-            if d == 2:
-                thetas[c * d + 1] = ratio * size
-            light = sub.light_many(thetas)
-            cost = ((background + gain * light - data[nearest == c, None]) ** 2).sum(axis=0)
-            theta[c * d: c * d + d] = thetas[c * d: c * d + d, np.argmin(cost)]
-        theta = _balanced(theta, beta, scene.friction, frictionless)
-    return theta
+    f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
+    levels = np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
+    iters = min(opts.max_iter, opts.start_iter)
+
+    def refit(theta):
+        p, cost, *_ = _levenberg_marquardt(gmap, theta, scene.friction, frictionless, iters,
+                                           opts.start_ftol)
+        return cost, p
+
+    found = []
+    uniform = _uniform_scan(gmap, beta, f_1, scene, opts, frictionless, interior=True)
+    for theta in (first, *uniform[: opts.rescue_keep - 1]):
+        theta = theta.copy()
+        for _ in range(opts.rescue_rounds):
+            for c in range(beta.size):
+                block = slice(c * d, (c + 1) * d)
+                unit = np.zeros_like(theta)
+                unit[c * d] = f_1
+                if d == 2 and theta[c * d] > 0:
+                    unit[c * d + 1] = f_1 * theta[c * d + 1] / theta[c * d]
+                rest = theta.copy()
+                rest[block] = 0.0
+                theta = rest + unit * levels[np.argmin(gmap.line_cost(rest, unit, levels))]
+        found.append(refit(theta))
+    for _ in range(opts.rescue_rounds):
+        base = min(found, key=lambda t: t[0])[1]
+        for c in range(beta.size):
+            for factor in (0.3, 0.6, 1.5):
+                trial = base.copy()
+                trial[c * d:(c + 1) * d] *= factor
+                found.append(refit(trial))
+    found.sort(key=lambda t: t[0])
+    keep = []
+    for _, p in found:
+        if all(np.abs(p - q).max() > 0.25 * f_1 for q in [first, *keep]):
+            keep.append(p)
+        if len(keep) == opts.rescue_keep:
+            break
+    return [_balanced(p, beta, scene.friction, frictionless) for p in keep]
 
 
 def _scale_scan(model, data, theta, levels, opts):
-    """Starts along the ray s·θ, s within ±25 %: the best ``opts.restarts`` local minima."""
+    """Starts along the ray s·θ, s within ±25 %: local minima of the misfit away from s = 1."""
     gain, background = levels
     scales = np.geomspace(0.8, 1.25, 4 * opts.scan // 3 + 1)
     light = model.light_many(theta[:, None] * scales[None, :])
     cost = ((background + gain * light - data[:, None]) ** 2).sum(axis=0)
     inner = np.r_[True, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
-    best = sorted(np.flatnonzero(inner), key=lambda i: cost[i])[: max(opts.restarts, 1)]
-    return [theta * scales[i] for i in best]
+    inner &= np.abs(np.log(scales)) > 0.03
+    return [theta * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
 
 
 def solve_grain(
@@ -717,24 +754,41 @@ def solve_grain(
     problem = _Problem(model, data, balance, fixed)
     rough = _Problem(coarse, data, balance, fixed)
     levels = fixed or (gain0, lo_hi[0])
+    gmap = None
     if start is None:
-        searched = _gradient_start(coarse, data, patch, cx, cy, r_px, beta, scene, opts, levels,
-                                  frictionless)
-        if len(searched) < opts.restarts:  # the scale scan only adds starts beyond these
-            searched = searched + _scale_scan(coarse, data, searched[0], levels, opts)
-        starts = searched[: max(opts.restarts, 1)]
+        gmap, gmap_fit = _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels,
+                                         frictionless)
+        starts = [_balanced(gmap_fit, beta, scene.friction, frictionless)]
+        if opts.restarts > 1:  # minima of a scale scan along the start
+            starts += _scale_scan(coarse, data, starts[0], levels, opts)[: opts.restarts - 1]
     else:
         theta = pe.pack_forces(*start) if not frictionless else np.asarray(start[0], float)
         starts = [_balanced(np.nan_to_num(theta), beta, scene.friction, frictionless)]
-    # The pixel-centre fit only has to land in the full model's basin: looser tolerance.
-    best = _descend(rough, starts, levels, fixed, scene, frictionless, opts,
-                    ftol=None if coarse is model else max(opts.ftol, opts.coarse_ftol))
-    if coarse is not model:
-        best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
-                                    opts.max_iter, opts.ftol)
+
+    def fit_from(starts):
+        # The pixel-centre fit only has to land in the full model's basin: looser tolerance.
+        best = _descend(rough, starts, levels, fixed, scene, frictionless, opts,
+                        ftol=None if coarse is model else max(opts.ftol, opts.coarse_ftol))
+        if coarse is not model:
+            best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
+                                        opts.max_iter, opts.ftol)
+        return best
+
+    best = fit_from(starts)
+    if gmap is not None and opts.rescue_rounds and _misfit(best, problem) > opts.misfit:
+        rescue = _rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, frictionless)
+        if rescue:
+            best = min(best, fit_from(rescue), key=lambda run: run[1])
     p, cost, r, j, converged = best
     return _finish(p, cost, r, j, converged, problem, model, beta, k, frictionless, opts,
                    window, keep_model, patch.shape)
+
+
+def _misfit(run, problem) -> float:
+    """RMS pixel residual of an LM run's result, in units of the gain."""
+    p, r = run[0], run[2]
+    n = problem.data.size
+    return float(np.sqrt(r[:n] @ r[:n] / n) / problem.scale(p)[0])
 
 
 def _finish(p, cost, r, j, converged, problem, model, beta, k, frictionless, opts, window,
@@ -976,6 +1030,16 @@ def solve_frame(
             levels = calibrate_levels(runner.map(_run_task, tasks(None, None, order)))
         all_grains = range(len(grains))
         fits = runner.map(_run_task, tasks(*(levels or (None, None)), all_grains))
+        # A misfit well above the frame's own noise is a wrong fringe branch: refit
+        # (with the rescue) and flag against that limit.
+        limit = _misfit_limit(fits, opts)
+        if limit < opts.misfit:
+            opts = dataclasses.replace(opts, misfit=limit)
+            high = [k for k, f in enumerate(fits)
+                    if f.theta is not None and f.residual > limit * f.gain]
+            refits = runner.map(_run_task, tasks(*(levels or (None, None)), high))
+            for k, new in zip(high, refits, strict=True):
+                fits[k] = new if new.cost < fits[k].cost else _poor(fits[k])
         # Grains whose fit failed (poor_fit) restart from their neighbours' forces.
         rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
         for _ in range(opts.network_rounds):
@@ -1001,6 +1065,25 @@ def solve_frame(
         if own:
             runner.close()
     return _tables(fits, grains, contacts, rows_of, scene)
+
+
+def _misfit_limit(fits: list[GrainFit], opts: SolveOptions) -> float:
+    """RMS misfit (× gain) above which a fit in this frame is poor (see :class:`SolveOptions`).
+
+    ``misfit_noise`` times the median misfit of the frame's solved, converged fits (the
+    image noise and model error), at least ``misfit_floor`` and at most ``misfit``.
+    """
+    seen = [f.residual / f.gain for f in fits if f.solved and f.converged and f.gain > 0]
+    if not seen:
+        return opts.misfit
+    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor, opts.misfit))
+
+
+def _poor(fit: GrainFit) -> GrainFit:
+    """The fit flagged ``poor_fit`` (its misfit is above the frame's limit)."""
+    if "poor_fit" in fit.flag:
+        return fit
+    return dataclasses.replace(fit, flag=",".join(["poor_fit", *filter(None, fit.flag.split(","))]))
 
 
 def _grain_g2(image, row) -> float:
