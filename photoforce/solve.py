@@ -176,7 +176,7 @@ class GrainModel:
     """
 
     def __init__(self, shape, cx, cy, r_px, beta, sample, *, scene: Scene, oversample: int,
-                 frictionless: bool, parent: GrainModel | None = None):
+                 frictionless: bool):
         self.shape = shape
         self.oversample = oversample
         self.blur_px = scene.blur_px
@@ -206,27 +206,12 @@ class GrainModel:
                              (lr.size, oversample, oversample))
         sy = np.broadcast_to((lr - cy)[:, None, None] + off[None, :, None],
                              (lr.size, oversample, oversample))
-        pos = None
-        if parent is not None and parent.oversample == oversample:
-            pos = np.searchsorted(parent._light_idx, light_idx)
-            if pos.size and (pos[-1] >= parent._light_idx.size
-                             or not np.array_equal(parent._light_idx[pos], light_idx)):
-                pos = None
-        if pos is not None:
-            # A subset of the parent's pixels: its basis rows, in the same order.
-            new_of = np.full(parent._light_idx.size, -1)
-            new_of[pos] = np.arange(light_idx.size)
-            keep = new_of[parent._owner] >= 0
-            owner = new_of[parent._owner[keep]]
-            a, b = parent.a[keep], parent.b[keep]
-        else:
-            inside = sx**2 + sy**2 < r_px**2
-            owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
-            mpp = scene.meters_per_pixel
-            a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
-            if frictionless:
-                a, b = a[:, 0::2], b[:, 0::2]
-        self._light_idx, self._owner = light_idx, owner
+        inside = sx**2 + sy**2 < r_px**2
+        owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
+        mpp = scene.meters_per_pixel
+        a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
+        if frictionless:
+            a, b = a[:, 0::2], b[:, 0::2]
         self.a, self.b = np.ascontiguousarray(a), np.ascontiguousarray(b)
         n_in = owner.size
         self.average = sp.csr_matrix(
@@ -1003,7 +988,7 @@ def solve_frame(
     margin = _blur_half_width(scene.blur_px) + 3
     has_edge = "edge" in grains.columns
 
-    def tasks(level_gain, level_bg, which):
+    def tasks(level_gain, level_bg, which, options=None):
         out = []
         for g in which:
             row = grains.iloc[g]
@@ -1015,7 +1000,7 @@ def solve_frame(
                 x_px=float(row["x_px"]) - c0, y_px=float(row["y_px"]) - r0,
                 r_px=float(row["r_px"]), beta=beta_all[rr],
                 edge=bool(row["edge"]) if has_edge else False,
-                offset=(r0, c0), scene=scene, options=opts, gain=level_gain,
+                offset=(r0, c0), scene=scene, options=options or opts, gain=level_gain,
                 background=level_bg, keep_model=keep_model,
             ))
         return out
@@ -1027,7 +1012,9 @@ def solve_frame(
         if levels is None:
             g2 = np.array([_grain_g2(image, row) for row in grains.itertuples()])
             order = np.argsort(-g2)[:calibration_grains]
-            levels = calibrate_levels(runner.map(_run_task, tasks(None, None, order)))
+            # Levels only need the grains that fit at once: no rescue here.
+            quick = dataclasses.replace(opts, rescue_rounds=0)
+            levels = calibrate_levels(runner.map(_run_task, tasks(None, None, order, quick)))
         all_grains = range(len(grains))
         fits = runner.map(_run_task, tasks(*(levels or (None, None)), all_grains))
         # A misfit well above the frame's own noise is a wrong fringe branch: refit

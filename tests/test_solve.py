@@ -53,12 +53,13 @@ def force_error(fit, f_n, f_t):
     return np.hypot(fit.f_n - f_n, fit.f_t - f_t) / np.hypot(f_n, f_t)
 
 
-@pytest.mark.parametrize("fringes, need", [(0.3, 4), (1.0, 4), (3.0, 4), (6.0, 4), (8.0, 1)])
-def test_noise_free_grains_are_recovered_or_flagged(fringes, need):
-    """Exact answers for random loads up to 6 fringes; a wrong fringe branch is flagged poor_fit.
+@pytest.mark.parametrize("fringes", [0.3, 1.0, 3.0, 6.0, 8.0, 10.0])
+def test_noise_free_grains_are_recovered_or_flagged(fringes):
+    """Exact answers for random loads of 0.3–10 fringes at r = 30 px.
 
-    At 8 fringes (r = 30 px: fringes near the contacts far below the pixel) the gradient-map
-    start is not always close enough; those grains must be flagged, never reported.
+    Past ~6 fringes the fringes near the contacts are far below the pixel; the
+    gradient-map start, then the rescue, must still find the branch. A wrong fringe
+    branch would have to be flagged poor_fit, never reported.
     """
     rng = np.random.default_rng(int(fringes * 10))
     scene = make_scene()
@@ -73,7 +74,63 @@ def test_noise_free_grains_are_recovered_or_flagged(fringes, need):
             assert fit.flag == "" and fit.converged and fit.residual < 1e-3
             assert np.all(np.isfinite(fit.f_n_err))
         exact += good
-    assert exact >= need  # isolated grains; in a frame, reciprocity covers a wrong branch
+    assert exact == 4
+
+
+def test_rescue_recovers_a_grain_whose_start_failed(monkeypatch):
+    """A collapsed start (all loads ×0.05, as blur makes of a stiff grain's gradient map):
+    without the rescue the fit is flagged poor_fit; with it, the exact answer."""
+    rng = np.random.default_rng(21)
+    scene = make_scene()
+    beta, f_n, f_t = balanced_load(rng, 4, 6.0, 30)
+    image, cx, cy = render_grain(beta, f_n, f_t, 30, scene)
+    real_start = solve._gradient_start
+
+    def collapsed(*args, **kwargs):
+        gmap, _ = real_start(*args, **kwargs)
+        return gmap, 0.05 * pe.pack_forces(f_n, f_t)
+
+    monkeypatch.setattr(solve, "_gradient_start", collapsed)
+    kw = dict(gain=1.0, background=0.0)
+    plain = solve.solve_grain(image, cx, cy, 30, beta, scene,
+                              options=solve.solve_options(scene, rescue_rounds=0), **kw)
+    assert "poor_fit" in plain.flag and not plain.solved
+    fit = solve.solve_grain(image, cx, cy, 30, beta, scene, **kw)
+    assert fit.flag == "" and np.max(force_error(fit, f_n, f_t)) < 1e-3
+
+
+def test_gradient_map_minimum_is_near_the_true_load():
+    """The phase-demodulated gradient map: its LM minimum from the true load of a
+    6-fringe grain moves each contact by < 0.3 fringe (noise-free) and < 0.5 (camera),
+    inside the basin of the intensity fit."""
+    rng = np.random.default_rng(8)
+    for camera, tol in ((NOISELESS, 0.3), (Camera(), 0.5)):
+        scene = make_scene(blur=camera.blur_px)
+        beta, f_n, f_t = balanced_load(rng, 4, 6.0, 30)
+        image, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=camera, seed=3)
+        gmap = solve._GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
+                                  (camera.gain, camera.background), False)
+        theta = pe.pack_forces(f_n, f_t)
+        p, *_ = solve._levenberg_marquardt(gmap, theta, 0.5, False, 50, 1e-10)
+        f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
+        assert np.max(np.abs(p - theta)) < tol * f_1
+
+
+def test_misfit_limit_follows_the_frame_noise():
+    """3× the frame's median misfit, clipped to [misfit_floor, misfit]; a fit above it is poor."""
+    opts = solve.solve_options("balanced")
+
+    def fit(residual, flag=""):
+        one = np.ones(1)
+        return solve.GrainFit(one, one, one, one, residual=residual, converged=True, flag=flag,
+                              gain=0.9, theta=np.ones(2))
+
+    noisy = [fit(0.9 * 0.011)] * 9 + [fit(0.9 * 0.05)]
+    assert solve._misfit_limit(noisy, opts) == pytest.approx(0.033)
+    assert solve._misfit_limit([fit(1e-6)] * 5, opts) == opts.misfit_floor
+    assert solve._misfit_limit([fit(0.04)] * 5, opts) == opts.misfit
+    poor = solve._poor(fit(0.05, "not_converged"))
+    assert poor.flag == "poor_fit,not_converged" and not poor.solved
 
 
 def test_camera_noise_and_blur_with_fitted_levels():
@@ -293,25 +350,6 @@ def test_grain_model_jacobian_matches_the_reference_and_finite_differences(polar
         step[col] = h
         fd = (model.light(theta + step, False)[0] - model.light(theta - step, False)[0]) / (2 * h)
         np.testing.assert_allclose(jac[:, col], fd, atol=1e-5 * np.abs(jac).max())
-
-
-def test_sub_model_reuses_the_parents_basis_exactly(monkeypatch):
-    rng = np.random.default_rng(4)
-    scene = make_scene(blur=0.7)
-    beta, f_n, f_t = balanced_load(rng, 3, 1.5, 30)
-    shape, cx, cy = (78, 78), 38.3, 37.8
-    sample = solve._sample_mask(shape, cx, cy, 30, beta, solve.solve_options(scene))
-    kw = dict(scene=scene, oversample=1, frictionless=False)
-    parent = solve.GrainModel(shape, cx, cy, 30, beta, sample, **kw)
-    part = sample & (np.arange(shape[1])[None, :] < cx)
-    direct = solve.GrainModel(shape, cx, cy, 30, beta, part, **kw)
-    with monkeypatch.context() as m:  # the basis must come from the parent, not be recomputed
-        m.setattr(pe, "difference_basis", None)
-        shared = solve.GrainModel(shape, cx, cy, 30, beta, part, parent=parent, **kw)
-    np.testing.assert_array_equal(shared.a, direct.a)
-    np.testing.assert_array_equal(shared.b, direct.b)
-    thetas = np.stack([pe.pack_forces(f_n, f_t) * s for s in (0.8, 1.0, 1.2)], axis=1)
-    np.testing.assert_array_equal(shared.light_many(thetas), direct.light_many(thetas))
 
 
 def test_gradient_map_jacobian_matches_finite_differences():
