@@ -98,18 +98,14 @@ def difference_basis(x, y, beta, radius):
     beta = np.atleast_1d(np.asarray(beta, dtype=float))
     rx, ry, inv4 = _flamant_terms(x, y, beta, radius)
     c, s = np.cos(beta), np.sin(beta)
-    dxx_yy = rx * rx - ry * ry
-    dxy = rx * ry
-    g = -(2.0 / np.pi) * inv4
-    proj_n = -(c * rx + s * ry)  # F·ρ for F = −n̂_out (unit f_n)
-    proj_t = -s * rx + c * ry  # F·ρ for F = t̂ (unit f_t)
+    g = (-2.0 / np.pi) * inv4
+    g_diff = g * (rx * rx - ry * ry)
+    g_xy = g * (rx * ry)
+    # F·ρ for unit f_n (F = −n̂_out) and unit f_t (F = t̂), stacked as (P, K, 2).
+    proj = np.stack((-(c * rx + s * ry), c * ry - s * rx), axis=2)
     n_pts, n_con = rx.shape
-    a = np.empty((n_pts, 2 * n_con))
-    b = np.empty((n_pts, 2 * n_con))
-    a[:, 0::2] = g * proj_n * dxx_yy
-    a[:, 1::2] = g * proj_t * dxx_yy
-    b[:, 0::2] = g * proj_n * dxy
-    b[:, 1::2] = g * proj_t * dxy
+    a = (g_diff[:, :, None] * proj).reshape(n_pts, 2 * n_con)
+    b = (g_xy[:, :, None] * proj).reshape(n_pts, 2 * n_con)
     return a, b
 
 

@@ -48,6 +48,7 @@ results.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -91,7 +92,8 @@ class SolveOptions:
     min_pixels: fewest pixels a grain needs; max_cond: condition number above
     which a fit is flagged ``ill_conditioned`` (forces kept, with their errors);
     network_rounds: rounds in which :func:`solve_frame` refits poor_fit grains from
-    their neighbours' reconciled forces.
+    their neighbours' reconciled forces; radius_range: half range (px) of the frame's
+    radius-offset fit in :func:`solve_frame` (0: radii used as given).
     """
 
     oversample: int = 2
@@ -117,10 +119,12 @@ class SolveOptions:
     network_rounds: int = 2
     start_keep: int = 1
     coarse_ftol: float = 1e-3
+    coarse_stride: int = 2
     rescue_rounds: int = 2
     rescue_keep: int = 3
     misfit_noise: float = 3.0
     misfit_floor: float = 0.02
+    radius_range: float = 1.0
 
 
 PRESETS = {
@@ -465,17 +469,25 @@ class _GradientMap:
             a, b = pe.difference_basis(x + dx * mpp, y + dy * mpp, beta, radius)
             return (a[:, 0::2], b[:, 0::2]) if frictionless else (a, b)
 
-        self.a, self.b = basis(0.0, 0.0)
+        a, b = basis(0.0, 0.0)
         (a1, b1), (a0, b0) = basis(step, 0.0), basis(-step, 0.0)
-        self.ax, self.bx = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        ax, bx = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
         (a1, b1), (a0, b0) = basis(0.0, step), basis(0.0, -step)
-        self.ay, self.by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        ay, by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
         self.fringe_value, self.blur_px = scene.fringe_value, scene.blur_px
-        self.m = self.a.shape[1]
         # All six bases in one (6, n, m) stack: one product per evaluation.
-        self._stack = np.ascontiguousarray(
-            np.stack((self.a, self.b, self.ax, self.ay, self.bx, self.by)))
+        self._set_stack(np.stack((a, b, ax, ay, bx, by)))
+
+    def _set_stack(self, stack):
+        self._stack = np.ascontiguousarray(stack)
+        self.m = self._stack.shape[2]
         self._flat = self._stack.reshape(-1, self.m)
+
+    def normal(self) -> _GradientMap:
+        """The same map in f_n alone (the even columns of a frictional map's bases)."""
+        view = copy.copy(self)
+        view._set_stack(self._stack[:, :, 0::2])
+        return view
 
     def _power(self, fx, fy):
         """Mean squared central-difference gradient of a plane fringe wave, and its derivatives.
@@ -553,68 +565,82 @@ def _descend(problem, starts, levels, fixed, scene, frictionless, opts, ftol=Non
     ``ftol``: the continuation's tolerance (default ``opts.ftol``; looser when a polish
     on the full model follows).
     """
+    tol = opts.ftol if ftol is None else ftol
+    single = len(starts) == 1
     runs = [_levenberg_marquardt(problem, s if fixed else np.concatenate((s, levels)),
                                  scene.friction, frictionless,
-                                 opts.screen_iter if len(starts) > 1 else opts.max_iter,
-                                 opts.ftol) for s in starts]
+                                 opts.max_iter if single else opts.screen_iter,
+                                 tol if single else opts.ftol) for s in starts]
     best = min(runs, key=lambda run: run[1])
     if not best[4]:
         best = _levenberg_marquardt(problem, best[0], scene.friction, frictionless,
-                                    opts.max_iter, opts.ftol if ftol is None else ftol)
+                                    opts.max_iter, tol)
     return best
 
 
-def _uniform_scan(gmap, beta, f_1, scene, opts, frictionless, interior=False):
-    """Uniform balanced loads s·θ₁ at the local minima of the map's misfit along s, best first.
+def _uniform_scan(gmap, beta, f_1, opts, d=1, interior=False):
+    """Uniform normal loads s·f_1 at the local minima of the map's misfit, best first (f_n).
 
     s spans ``opts.start_fringes`` (fringes at the grain's diameter) in
     ``opts.start_levels`` geometric steps; the scan costs one basis product (the
-    map's frequencies scale with s).
+    map's frequencies scale with s); ``d``: unknowns per contact of the map (2: f_t =
+    0 in the scan); ``interior``: leave out the lowest s.
     """
-    d = 1 if frictionless else 2
     unit = np.zeros(beta.size * d)
     unit[0::d] = f_1
-    unit = _balanced(unit, beta, scene.friction, frictionless)
     scales = np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
     cost = gmap.line_cost(np.zeros_like(unit), unit, scales)
     inner = np.r_[not interior, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
-    return [unit * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
+    return [unit[0::d] * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
 
 
 def _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
-    """The gradient map of a grain and the start it gives, θ (N).
+    """The gradient map of a grain and the start it gives, θ (N, unbalanced).
 
-    :class:`_GradientMap` is fitted by LM (``opts.start_iter`` iterations, tolerance
-    ``opts.start_ftol``) from the ``opts.start_keep`` best uniform loads of
-    :func:`_uniform_scan`, the lowest misfit kept (a uniform 1-fringe load where the
-    map has too few pixels). Returns (map, fitted θ, unbalanced).
+    :class:`_GradientMap` is first fitted in f_n alone (f_t = 0: the map is weak in
+    the tangential loads, and a poor f_t, once balanced, drags f_n away) by LM
+    (``opts.start_iter`` iterations, tolerance ``opts.start_ftol``) from the
+    ``opts.start_keep`` best uniform loads of :func:`_uniform_scan` (and its best
+    interior one, if none of those is), the lowest misfit kept; then, for a frictional
+    scene, the map in (f_n, f_t) from there. A map with
+    too few pixels gives a uniform 1-fringe load. Returns (map of θ, θ).
     """
-    d = 1 if frictionless else 2
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
     gmap = _GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
-    if gmap.data.size <= gmap.m:
-        theta = np.zeros(beta.size * d)
-        theta[0::d] = f_1
-        return gmap, _balanced(theta, beta, scene.friction, frictionless)
-    starts = _uniform_scan(gmap, beta, f_1, scene, opts, frictionless)[: max(opts.start_keep, 1)]
-    runs = [_levenberg_marquardt(gmap, s, scene.friction, frictionless,
-                                 min(opts.max_iter, opts.start_iter), opts.start_ftol)
-            for s in starts]
-    return gmap, min(runs, key=lambda run: run[1])[0]
+    normal = gmap if frictionless else gmap.normal()
+    iters = min(opts.max_iter, opts.start_iter)
+    if normal.data.size <= gmap.m:
+        f_n = np.full(beta.size, f_1)
+    else:
+        starts = _uniform_scan(normal, beta, f_1, opts)[: max(opts.start_keep, 1)]
+        inner = _uniform_scan(normal, beta, f_1, opts, interior=True)[:1]
+        if inner and not any(np.array_equal(inner[0], s) for s in starts):
+            starts += inner  # the lowest load alone: blur also flattens a stiff grain's map
+        runs = [_levenberg_marquardt(normal, s, scene.friction, True, iters, opts.start_ftol)
+                for s in starts]
+        f_n = min(runs, key=lambda run: run[1])[0]
+    if frictionless:
+        return gmap, f_n
+    if normal.data.size <= gmap.m:
+        return gmap, pe.pack_forces(f_n, 0.0)
+    return gmap, _levenberg_marquardt(gmap, pe.pack_forces(f_n, 0.0), scene.friction, False,
+                                      iters, opts.start_ftol)[0]
 
 
 def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
     """Starts θ (N) for a grain whose first fit failed: other minima of the gradient map.
 
-    From the map's first fit ``first`` and from the best uniform load of
+    From the map's first fit ``first`` and from the best interior minima of
     :func:`_uniform_scan`, ``opts.rescue_rounds`` Gauss–Seidel sweeps of global
     one-contact scans (each contact's f_n over ``opts.start_fringes`` in
     ``opts.start_levels`` steps, its f_t/f_n kept, the others held; the map's misfit
     along such a line costs two basis products), then the map refitted by LM as in
-    :func:`_gradient_start`. A weak contact beside a strong one, or a grain past ~6
-    fringes where the map aliases and blur erases the gradient, sits in such a second
-    minimum. Returns the ``opts.rescue_keep`` lowest distinct minima (a quarter fringe
-    apart, and from ``first``), balanced.
+    :func:`_gradient_start`; then ``opts.rescue_rounds`` rounds in which each contact's
+    load of the best minimum so far is scaled by 0.3, 0.6 and 1.5 in turn and the map
+    refitted. A weak contact beside a strong one, or a grain past ~6 fringes where the
+    map aliases and blur erases the gradient, sits in such a second minimum. Returns
+    the ``opts.rescue_keep`` lowest distinct minima (a quarter fringe apart, and from
+    ``first``), balanced.
     """
     d = 1 if frictionless else 2
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
@@ -626,19 +652,19 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
                                            opts.start_ftol)
         return cost, p
 
+    uniform = [f_n if frictionless else pe.pack_forces(f_n, 0.0)
+               for f_n in _uniform_scan(gmap, beta, f_1, opts, d, interior=True)]
     found = []
-    uniform = _uniform_scan(gmap, beta, f_1, scene, opts, frictionless, interior=True)
     for theta in (first, *uniform[: opts.rescue_keep - 1]):
         theta = theta.copy()
         for _ in range(opts.rescue_rounds):
             for c in range(beta.size):
-                block = slice(c * d, (c + 1) * d)
                 unit = np.zeros_like(theta)
                 unit[c * d] = f_1
                 if d == 2 and theta[c * d] > 0:
                     unit[c * d + 1] = f_1 * theta[c * d + 1] / theta[c * d]
                 rest = theta.copy()
-                rest[block] = 0.0
+                rest[c * d:(c + 1) * d] = 0.0
                 theta = rest + unit * levels[np.argmin(gmap.line_cost(rest, unit, levels))]
         found.append(refit(theta))
     for _ in range(opts.rescue_rounds):
@@ -727,17 +753,27 @@ def solve_grain(
     model = GrainModel(patch.shape, cx, cy, r_px, beta, sample, scene=scene,
                        oversample=opts.oversample, frictionless=frictionless)
     # Search and screening on the pixel-centre model (4× cheaper), polish on the full one.
-    coarse = model if opts.oversample == 1 else GrainModel(
-        patch.shape, cx, cy, r_px, beta, sample, scene=scene, oversample=1,
-        frictionless=frictionless)
     data = patch.ravel()[model.sample_idx]
+    rows, cols = np.divmod(model.sample_idx, patch.shape[1])
+    step = max(opts.coarse_stride, 1)
+    thin = (rows % step == 0) & (cols % step == 0)
+    if thin.sum() < max(opts.min_pixels, 2 * m + 2):
+        thin[:] = True
+    if opts.oversample == 1 and thin.all():
+        coarse = model
+    else:
+        sub = np.zeros(patch.size, bool)
+        sub[model.sample_idx[thin]] = True
+        coarse = GrainModel(patch.shape, cx, cy, r_px, beta, sub.reshape(patch.shape),
+                            scene=scene, oversample=1, frictionless=frictionless)
+    coarse_data = data[thin]
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
     balance = balance_matrix(beta, frictionless) * (opts.balance_weight * np.sqrt(n_pix) / f_1)
     fixed = None if gain is None or background is None else (float(gain), float(background))
     lo_hi = np.percentile(data, [1, 99])
     gain0 = fixed[0] if fixed else max(lo_hi[1] - lo_hi[0], 1e-3)
     problem = _Problem(model, data, balance, fixed)
-    rough = _Problem(coarse, data, balance, fixed)
+    rough = _Problem(coarse, coarse_data, balance * np.sqrt(thin.mean()), fixed)
     levels = fixed or (gain0, lo_hi[0])
     gmap = None
     if start is None:
@@ -745,7 +781,8 @@ def solve_grain(
                                          frictionless)
         starts = [_balanced(gmap_fit, beta, scene.friction, frictionless)]
         if opts.restarts > 1:  # minima of a scale scan along the start
-            starts += _scale_scan(coarse, data, starts[0], levels, opts)[: opts.restarts - 1]
+            starts += _scale_scan(coarse, coarse_data, starts[0], levels,
+                                  opts)[: opts.restarts - 1]
     else:
         theta = pe.pack_forces(*start) if not frictionless else np.asarray(start[0], float)
         starts = [_balanced(np.nan_to_num(theta), beta, scene.friction, frictionless)]
@@ -862,13 +899,14 @@ def _run_task(task: _Task) -> GrainFit:
 
 
 def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFrame,
-              frictionless: bool, mu: float):
+              frictionless: bool, mu: float, errors: bool = True):
     """Reciprocity over the network: one (f_n, f_t) per contact_id from all solved sides.
 
     Minimises Σ_grains [½ δᵀ H δ + gᵀ δ + ½ |W x_i|²] (δ = x_i − θ_i; H, g, W the
     grain's pixel information, gradient and balance rows) over the per-contact
     unknowns x, a sparse normal system; returns per directed row (f_n, f_t,
-    f_n_err, f_t_err, sides) with NaN where no side was solved.
+    f_n_err, f_t_err, sides) with NaN where no side was solved (and for the errors
+    unless ``errors``: their diagonal of the inverse is most of the cost).
     """
     ids = contacts["contact_id"].to_numpy()
     units, unit_of_row = np.unique(ids, return_inverse=True)
@@ -898,12 +936,12 @@ def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFra
     keep = np.flatnonzero(seen)
     mat = mat[keep][:, keep]
     mat = mat + sp.identity(keep.size, format="csc") * 1e-12 * abs(mat.diagonal()).max()
-    lu = spla.splu(mat.tocsc())
+    lu = spla.splu(mat.tocsc(), permc_spec="MMD_AT_PLUS_A")
     x = np.full(n_unk, np.nan)
     x[keep] = lu.solve(rhs[keep])
     var = np.full(n_unk, np.nan)
     chunk = 512
-    for start in range(0, keep.size, chunk):
+    for start in range(0, keep.size if errors else 0, chunk):
         cols = np.arange(start, min(start + chunk, keep.size))
         e = np.zeros((keep.size, cols.size))
         e[cols, np.arange(cols.size)] = 1.0
@@ -988,17 +1026,19 @@ def solve_frame(
     margin = _blur_half_width(scene.blur_px) + 3
     has_edge = "edge" in grains.columns
 
-    def tasks(level_gain, level_bg, which, options=None):
+    radius_offset = 0.0  # px, added to every detected radius (see _fit_radius_offset)
+
+    def tasks(level_gain, level_bg, which, options=None, offset=None):
         out = []
         for g in which:
             row = grains.iloc[g]
             rr = rows_of.get(row["id"], np.array([], int))
-            (r0, r1, c0, c1), _ = _window(row["x_px"], row["y_px"], row["r_px"], margin,
-                                          image.shape)
+            r_px = float(row["r_px"]) + (radius_offset if offset is None else offset)
+            (r0, r1, c0, c1), _ = _window(row["x_px"], row["y_px"], r_px, margin, image.shape)
             out.append(_Task(
                 patch=image[r0:r1, c0:c1], saturated=sat[r0:r1, c0:c1],
                 x_px=float(row["x_px"]) - c0, y_px=float(row["y_px"]) - r0,
-                r_px=float(row["r_px"]), beta=beta_all[rr],
+                r_px=r_px, beta=beta_all[rr],
                 edge=bool(row["edge"]) if has_edge else False,
                 offset=(r0, c0), scene=scene, options=options or opts, gain=level_gain,
                 background=level_bg, keep_model=keep_model,
@@ -1009,12 +1049,18 @@ def solve_frame(
     runner = make_executor(executor)
     try:
         levels = None if gain is None or background is None else (gain, background)
-        if levels is None:
+        if levels is None or opts.radius_range > 0:
             g2 = np.array([_grain_g2(image, row) for row in grains.itertuples()])
             order = np.argsort(-g2)[:calibration_grains]
-            # Levels only need the grains that fit at once: no rescue here.
+            # Calibration only needs the grains that fit at once: no rescue here.
             quick = dataclasses.replace(opts, rescue_rounds=0)
-            levels = calibrate_levels(runner.map(_run_task, tasks(None, None, order, quick)))
+            known = levels or (None, None)
+            calibration = runner.map(_run_task, tasks(*known, order, quick))
+            if opts.radius_range > 0:
+                radius_offset, calibration = _fit_radius_offset(
+                    runner, lambda delta, which: tasks(*known, which, quick, delta),
+                    order, calibration, opts)
+            levels = levels or calibrate_levels(calibration)
         all_grains = range(len(grains))
         fits = runner.map(_run_task, tasks(*(levels or (None, None)), all_grains))
         # A misfit well above the frame's own noise is a wrong fringe branch: refit
@@ -1033,7 +1079,8 @@ def solve_frame(
             poor = [k for k, f in enumerate(fits) if f.theta is not None and not f.solved]
             if not poor:
                 break
-            f_n, f_t, *_ = reconcile(fits, rows, contacts, scene.frictionless, scene.friction)
+            f_n, f_t, *_ = reconcile(fits, rows, contacts, scene.frictionless, scene.friction,
+                                     errors=False)
             retry = tasks(*(levels or (None, None)), poor)
             for task, k in zip(retry, poor, strict=True):
                 rr = rows[k]
@@ -1051,7 +1098,53 @@ def solve_frame(
     finally:
         if own:
             runner.close()
-    return _tables(fits, grains, contacts, rows_of, scene)
+    if radius_offset:
+        grains = grains.assign(r_px=grains["r_px"] + radius_offset)
+        if "r" in grains.columns:
+            grains["r"] = grains["r"] + radius_offset * scene.meters_per_pixel
+    return _tables(fits, grains.assign(radius_offset_px=radius_offset), contacts, rows_of, scene)
+
+
+def _fit_radius_offset(runner, make_tasks, order, fits, opts):
+    """One radius offset (px) for the frame's detected disks, from the fringe image.
+
+    A detector's radius bias (a dark rim shading moves the particle image's half level
+    inward) shifts the contact points and so the Flamant field that dominates near
+    them. The calibration grains that solved are refitted from their forces with
+    every radius offset by δ ∈ ``opts.radius_range`` × (−1, −½, 0, ½, 1); a parabola
+    through the lowest mean squared misfit and its neighbours, refined once on a grid
+    a quarter as wide, gives δ. Returns (δ, the calibration fits at δ); (0, fits) when
+    fewer than 3 grains solved.
+    """
+    good = [k for k, f in zip(order, fits, strict=True) if f.solved and f.converged]
+    if len(good) < 3:
+        return 0.0, fits
+    start = {k: (f.f_n, f.f_t) for k, f in zip(order, fits, strict=True)}
+
+    def misfit(deltas):
+        out = []
+        for delta in deltas:
+            batch = make_tasks(delta, good)
+            for task, k in zip(batch, good, strict=True):
+                task.start = start[k]
+            refits = runner.map(_run_task, batch)
+            out.append(np.mean([(f.residual / f.gain) ** 2 if f.theta is not None else np.inf
+                                for f in refits]))
+        return np.array(out)
+
+    def vertex(deltas, cost):
+        i = int(np.clip(np.argmin(cost), 1, len(deltas) - 2))
+        a, b, _ = np.polyfit(deltas[i - 1:i + 2], cost[i - 1:i + 2], 2)
+        if not np.isfinite(a) or a <= 0:
+            return float(deltas[np.argmin(cost)])
+        return float(np.clip(-b / (2 * a), deltas[i - 1], deltas[i + 1]))
+
+    deltas = opts.radius_range * np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+    delta = vertex(deltas, misfit(deltas))
+    fine = delta + 0.25 * opts.radius_range * np.array([-0.5, 0.0, 0.5])
+    delta = vertex(fine, misfit(fine))
+    batch = make_tasks(delta, order)
+    return delta, runner.map(_run_task, batch)
 
 
 def _misfit_limit(fits: list[GrainFit], opts: SolveOptions) -> float:
