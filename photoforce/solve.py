@@ -19,16 +19,18 @@ Per grain, a bounded Levenberg–Marquardt fit of the vector of pixel residuals
 - **Balance.** Force and torque balance of the grain as soft residual rows,
   weight ``balance_weight·√n_pixels / f_1`` (f_1: the force of one fringe at the
   grain's diameter; ``balance_weight`` in fractions of full scale).
-- **Start.** No search over fringe orders of the intensity: the smoothed squared
-  image gradient is fitted first (:class:`_GradientMap`; it grows smoothly with
-  the local fringe density |∇N| instead of oscillating with every fringe), from a
-  few uniform loads; each contact's magnitude is then scanned within ±25 % on the
-  pixels nearest it (Gauss–Seidel, loads balanced); short LM runs from those
-  starts (and, for ``restarts`` > 2, from the minima of a scale scan), the best
-  continued. A fit whose RMS misfit stays above ``misfit``·gain is flagged
-  ``poor_fit``; in :func:`solve_frame`, such grains restart from their neighbours'
-  reconciled forces. Starts and screening use the pixel-centre model, the final
-  LM the full sub-pixel one.
+- **Start.** No search over fringe orders of the intensity: the squared image
+  gradient is fitted first (:class:`_GradientMap`). Demodulated by the pixel's own
+  phase, 4I(1 − I), it is a smooth function of the local fringe density |∇N|
+  instead of oscillating with every fringe: a scan of uniform loads, then LM in
+  f_n alone, then in (f_n, f_t), give each contact's load to a few tenths of a
+  fringe. An LM run from there on the pixel-centre model (and, for ``restarts``
+  > 1, from the minima of a scale scan) lands in the basin of the final LM on the
+  full sub-pixel model. If that fit's RMS misfit stays above ``misfit``·gain, the
+  rescue (:func:`_rescue_starts`: one-contact scans and per-contact rescalings of
+  the map) supplies other starts and the best fit is kept; one still above is
+  flagged ``poor_fit``. In :func:`solve_frame`, ``misfit`` follows the frame's
+  noise, and poor fits also restart from their neighbours' reconciled forces.
 - **Report.** RMS residual, converged flag, condition number of the weighted
   Jacobian, standard errors from the Gauss–Newton covariance (noise variance
   from the residual). Grains with one contact, cut by the image border (or
@@ -440,13 +442,16 @@ def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
 class _GradientMap:
     """The squared image gradient near a grain as a smooth function of θ (the start's model).
 
-    The image of a fringe pattern I = sin²(πN) has, averaged over a fringe, a squared
-    gradient (π²/2)|∇N|² (per px², I0 = 1); locally a plane wave of f = ∇N fringes/px,
-    sampled on the pixels (aliased above 0.5/px), blurred and central-differenced
-    (:meth:`_power`). Unlike the intensity, this does not oscillate with force at every
-    fringe: fitting it gives each contact's magnitude to ~10–20 % without a search over
-    fringe orders. ``data``: the image's squared central-difference gradient, smoothed
-    (normalised convolution over the fitted pixels), at every ``stride``-th pixel.
+    Locally the fringe pattern is a plane wave I = ½ − ½A cos 2πN of f = ∇N
+    fringes/px and contrast A (sampled at 2×2 points per pixel, blurred: A < 1 at
+    high f, aliased above 0.5/px); its squared central-difference gradient is
+    ¼ q(f) A² sin² 2πN, q = sin² 2πf_x + sin² 2πf_y (:meth:`_power`). The pixel's
+    own phase is read off the image, A² sin² 2πN = A² − 1 + 4I(1 − I), so the
+    model is a smooth function of |∇N| that does not oscillate with each fringe:
+    fitting it gives each contact's load to a few tenths of a fringe without a
+    search over fringe orders. ``data``: the image's squared central-difference
+    gradient (levels removed), ``phase``: 4I(1 − I), at every ``stride``-th pixel
+    inside the grain, away from the rim and the contacts.
     """
 
     def __init__(self, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless, stride=2):
@@ -490,12 +495,12 @@ class _GradientMap:
         return view
 
     def _power(self, fx, fy):
-        """Mean squared central-difference gradient of a plane fringe wave, and its derivatives.
+        """Squared central-difference gradient of a plane fringe wave at each pixel's phase.
 
         (fx, fy): fringes/px. The wave is sampled at 2×2 points per pixel (amplitude
         cos(πf/2) per axis; above 0.5/px it aliases to f − round(f)), blurred (at the
-        aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²)).
-        Returns (G, ∂G/∂fx, ∂G/∂fy).
+        aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²));
+        ``phase`` (4I(1 − I) of the data) sets sin² 2πN. Returns (G, ∂G/∂fx, ∂G/∂fy).
         """
         sx, cx1 = np.sin(np.pi * fx), np.cos(np.pi * fx)
         sy, cy1 = np.sin(np.pi * fy), np.cos(np.pi * fy)
@@ -988,8 +993,15 @@ def solve_frame(
     r_px (+ x, y, r; optional ``edge``); ``contacts``: directed rows (contact_id,
     i, j / WALL, wall, beta; rows with ``valid`` False are returned unfitted, NaN,
     with a flag). ``gain``/``background``: calibrated camera levels;
-    when absent they are fitted on the ``calibration_grains`` grains with the
-    most fringes (largest G²) and their medians used for all grains.
+    when absent they are fitted on the ``calibration_grains`` (at most an eighth of
+    the frame, at least 4) grains with the most fringes (largest G²) and their
+    medians used for all grains. On the same grains, unless the options'
+    ``radius_range`` is 0, one radius offset for all disks is fitted to the fringe
+    image (:func:`_fit_radius_offset`: a detector's radius bias moves the contact
+    points); the output's r_px (and r) include it. Then every grain is fitted; the
+    poor-fit limit becomes ``misfit_noise`` × the frame's median misfit (not below
+    ``misfit_floor``), grains above it are refitted with the rescue, and poor fits
+    restart from their neighbours' reconciled forces (``network_rounds``).
 
     Returns ``(grains_out, contacts_out)``. Grain columns added: solved, flag
     ("" or comma-separated reasons: no_contacts, one_contact, edge, saturated,
@@ -997,8 +1009,8 @@ def solve_frame(
     (RMS residual above ``misfit``·gain, a wrong fringe branch): its forces are kept
     in f_n_fit but not used; not_converged, ill_conditioned — solved, use with care),
     residual (RMS, full-scale fractions), converged, cond, n_contacts, n_pixels, i0 and
-    background (levels used), net_force
-    (|ΣF| / Σ f_n after reconciliation). Contact columns: f_n, f_t (N; both rows of
+    background (levels used), net_force (|ΣF| / Σ f_n after reconciliation),
+    radius_offset_px (the fitted offset, px; 0 when not fitted). Contact columns: f_n, f_t (N; both rows of
     a contact equal), f_n_err, f_t_err (standard errors, N), f_n_fit, f_t_fit
     (grain i's own fit), sides (grain fits that entered: 0–2), solved, flag
     ("" or why there is no force). Frictionless scenes: f_t ≡ 0 by assumption.
@@ -1051,7 +1063,9 @@ def solve_frame(
         levels = None if gain is None or background is None else (gain, background)
         if levels is None or opts.radius_range > 0:
             g2 = np.array([_grain_g2(image, row) for row in grains.itertuples()])
-            order = np.argsort(-g2)[:calibration_grains]
+            # at most calibration_grains, and no more than an eighth of the frame (≥ 4)
+            count = min(calibration_grains, max(4, len(grains) // 8))
+            order = np.argsort(-g2)[:count]
             # Calibration only needs the grains that fit at once: no rescue here.
             quick = dataclasses.replace(opts, rescue_rounds=0)
             known = levels or (None, None)

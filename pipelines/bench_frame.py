@@ -5,9 +5,10 @@
 Renders a walled frictional packing (1228 bidisperse disks, ratio 1.4, μ = 0.5,
 mean 1.5 fringes, realistic 8-bit camera) into a 2240×2240-class frame, writes it
 as a one-frame biax folder, and times `pipeline.run_folder` on it stage by
-stage. Prints the wall time of each stage and the force error of the solved
+stage. Prints the wall time of each stage, the force error of the solved
 contacts against the truth (contacts above 0.1 fringe; unsolved ones reported
-as a fraction, not as errors).
+as a fraction, not as errors), the grains' flags and the radius offset the solve
+fitted to the detected disks.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +119,9 @@ def main() -> None:
         "total_seconds": total,
         "target_seconds": 60.0,
         "grains_flagged": float((g_out["flag"] != "").mean()),
+        "flag_counts": dict(Counter(part for flag in g_out["flag"] for part in flag.split(",")
+                                    if part)),
+        "radius_offset_px": float(g_out["radius_offset_px"].iloc[0]),
         "contacts_above_0.1_fringe": strong,
         "unsolved_fraction": unsolved / max(strong, 1),
         "median_rel_error": float(np.median(errors)) if errors.size else None,
@@ -131,6 +136,8 @@ def main() -> None:
         f"{strong}, unsolved {result['unsolved_fraction']:.1%}; solved: median error "
         f"{result['median_rel_error']:.2%}, p95 {result['p95_rel_error']:.2%}"
     )
+    print(f"flags: {result['flag_counts']}; radius offset fitted "
+          f"{result['radius_offset_px']:+.3f} px")
     io.write_json(args.out, result)
 
 

@@ -152,7 +152,9 @@ def photoforce_errors(paths, max_grains, preset):
                       friction=0.5, blur_px=float(d["blur_px"]), preset=preset,
                       size_classes=(SizeClass("small", float(g["r_px"].min())),))
         start = time.process_time()
-        g_out, c_out = solve.solve_frame(d["image"], g, c.drop(columns=["f_n", "f_t"]), scene)
+        # True geometry, as pepe gets: no radius-offset fit.
+        g_out, c_out = solve.solve_frame(d["image"], g, c.drop(columns=["f_n", "f_t"]), scene,
+                                         options=solve.solve_options(scene, radius_range=0.0))
         total += time.process_time() - start
         counts = c.groupby("i").size()
         n += int((counts >= 2).sum())

@@ -144,7 +144,10 @@ def run_frames(frames, radius, presets, cameras, seed, save_dir):
                 image, grains, contacts = rendered[name, k]
                 geometry = contacts.drop(columns=["f_n", "f_t"])
                 start = time.process_time()
-                g_out, c_out = solve.solve_frame(image, grains, geometry, scene)
+                # True geometry: no radius-offset fit (bench_frame.py measures it).
+                g_out, c_out = solve.solve_frame(
+                    image, grains, geometry, scene,
+                    options=solve.solve_options(scene, radius_range=0.0))
                 seconds += time.process_time() - start
                 fringes, gmax, rel, angle = contact_errors(contacts, c_out, grains)
                 for key, val in zip(parts, (rel, angle, fringes, gmax), strict=True):
