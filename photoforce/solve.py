@@ -1011,8 +1011,8 @@ def solve_frame(
     residual (RMS, full-scale fractions), converged, cond, n_contacts, n_pixels, i0 and
     background (levels used), net_force (|ΣF| / Σ f_n after reconciliation),
     radius_offset_px (the fitted offset, px; 0 when not fitted). Contact columns:
-    f_n, f_t (N; both rows of a contact equal), f_n_err, f_t_err (standard errors, N), f_n_fit, f_t_fit
-    (grain i's own fit), sides (grain fits that entered: 0–2), solved, flag
+    f_n, f_t (N; both rows of a contact equal), f_n_err, f_t_err (standard errors,
+    N), f_n_fit, f_t_fit (grain i's own fit), sides (grain fits that entered: 0–2), solved, flag
     ("" or why there is no force). Frictionless scenes: f_t ≡ 0 by assumption.
     """
     check_grains(grains, "solve_frame grains")
