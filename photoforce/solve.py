@@ -1124,13 +1124,15 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
 
     A detector's radius bias (a dark rim shading moves the particle image's half level
     inward) shifts the contact points and so the Flamant field that dominates near
-    them. The calibration grains that solved are refitted from their forces with
-    every radius offset by δ ∈ ``opts.radius_range`` × (−1, −½, 0, ½, 1); a parabola
-    through the lowest mean squared misfit and its neighbours, refined once on a grid
-    a quarter as wide, gives δ. Returns (δ, the calibration fits at δ); (0, fits) when
-    fewer than 3 grains solved.
+    them. The calibration grains whose misfit is below twice ``misfit`` are refitted
+    from their forces with every radius offset by δ ∈ ``opts.radius_range`` × (−1, −½,
+    0, ½, 1); a parabola through the lowest median squared misfit and its neighbours,
+    refined once on a grid a quarter as wide, gives δ. Returns (δ, the calibration fits
+    at δ); (0, fits) when fewer than 3 grains qualify.
     """
-    good = [k for k, f in zip(order, fits, strict=True) if f.solved and f.converged]
+    # A radius bias alone can lift the misfit past ``misfit``: accept up to twice that.
+    good = [k for k, f in zip(order, fits, strict=True)
+            if f.theta is not None and f.residual <= 2 * opts.misfit * f.gain]
     if len(good) < 3:
         return 0.0, fits
     start = {k: (f.f_n, f.f_t) for k, f in zip(order, fits, strict=True)}
@@ -1142,8 +1144,8 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
             for task, k in zip(batch, good, strict=True):
                 task.start = start[k]
             refits = runner.map(_run_task, batch)
-            out.append(np.mean([(f.residual / f.gain) ** 2 if f.theta is not None else np.inf
-                                for f in refits]))
+            out.append(np.median([(f.residual / f.gain) ** 2 if f.theta is not None else np.inf
+                                  for f in refits]))
         return np.array(out)
 
     def vertex(deltas, cost):

@@ -308,6 +308,24 @@ def test_frame_solve_reciprocity_and_honest_flags(packed_frame):
     assert np.median(err[big] / size[big]) < 1e-3
 
 
+def test_frame_fits_a_detectors_radius_bias(packed_frame):
+    """Radii given 0.4 px small (a dark rim's bias): the frame's offset is found to
+    0.05 px, the output radii include it, and the forces stay accurate (median 1e-3)."""
+    frame, scene = packed_frame
+    truth = frame.contacts
+    shrunk = frame.grains.assign(r_px=frame.grains["r_px"] - 0.4)
+    grains, contacts = solve.solve_frame(frame.fringe / NOISELESS.full_scale, shrunk,
+                                         truth.drop(columns=["f_n", "f_t"]), scene)
+    assert grains["radius_offset_px"].iloc[0] == pytest.approx(0.4, abs=0.05)
+    np.testing.assert_allclose(grains["r_px"], frame.grains["r_px"], atol=0.05)
+    solved = contacts["solved"].to_numpy()
+    err = np.hypot(contacts["f_n"] - truth["f_n"], contacts["f_t"] - truth["f_t"])
+    size = np.hypot(truth["f_n"], truth["f_t"])
+    big = solved & (size > pe.force_from_fringes(0.1, 32 * MPP, FS))
+    assert big.sum() > 0.8 * (size > pe.force_from_fringes(0.1, 32 * MPP, FS)).sum()
+    assert np.median(err[big] / size[big]) < 1e-3
+
+
 def test_executors_give_identical_results(packed_frame):
     from photoforce.executor import ProcessExecutor
 
