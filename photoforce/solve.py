@@ -106,7 +106,7 @@ class SolveOptions:
     screen_iter: int = 6
     misfit: float = 0.06
     start_fringes: tuple[float, float] = (0.3, 20.0)
-    start_levels: int = 24
+    start_levels: int = 16
     start_iter: int = 20
     start_ftol: float = 1e-3
     scan: int = 20
@@ -583,20 +583,21 @@ def _descend(problem, starts, levels, fixed, scene, frictionless, opts, ftol=Non
     return best
 
 
-def _uniform_scan(gmap, beta, f_1, opts, d=1, interior=False):
-    """Uniform normal loads s·f_1 at the local minima of the map's misfit, best first (f_n).
+def _uniform_scan(gmap, beta, f_1, opts, d=1):
+    """Uniform normal loads s·f_1 at the local minima of the map's misfit, best first.
 
     s spans ``opts.start_fringes`` (fringes at the grain's diameter) in
     ``opts.start_levels`` geometric steps; the scan costs one basis product (the
     map's frequencies scale with s); ``d``: unknowns per contact of the map (2: f_t =
-    0 in the scan); ``interior``: leave out the lowest s.
+    0 in the scan). Returns [(interior, f_n)]: interior is False for the lowest s.
     """
     unit = np.zeros(beta.size * d)
     unit[0::d] = f_1
     scales = np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
     cost = gmap.line_cost(np.zeros_like(unit), unit, scales)
-    inner = np.r_[not interior, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
-    return [unit[0::d] * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
+    minima = np.r_[True, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
+    return [(i > 0, unit[0::d] * scales[i])
+            for i in sorted(np.flatnonzero(minima), key=lambda i: cost[i])]
 
 
 def _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
@@ -617,10 +618,11 @@ def _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless
     if normal.data.size <= gmap.m:
         f_n = np.full(beta.size, f_1)
     else:
-        starts = _uniform_scan(normal, beta, f_1, opts)[: max(opts.start_keep, 1)]
-        inner = _uniform_scan(normal, beta, f_1, opts, interior=True)[:1]
-        if inner and not any(np.array_equal(inner[0], s) for s in starts):
-            starts += inner  # the lowest load alone: blur also flattens a stiff grain's map
+        scan = _uniform_scan(normal, beta, f_1, opts)
+        keep = scan[: max(opts.start_keep, 1)]
+        if not any(inner for inner, _ in keep):  # the lowest load alone: blur also
+            keep += [m for m in scan if m[0]][:1]  # flattens a stiff grain's map
+        starts = [f_n for _, f_n in keep]
         runs = [_levenberg_marquardt(normal, s, scene.friction, True, iters, opts.start_ftol)
                 for s in starts]
         f_n = min(runs, key=lambda run: run[1])[0]
@@ -658,7 +660,7 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
         return cost, p
 
     uniform = [f_n if frictionless else pe.pack_forces(f_n, 0.0)
-               for f_n in _uniform_scan(gmap, beta, f_1, opts, d, interior=True)]
+               for inner, f_n in _uniform_scan(gmap, beta, f_1, opts, d) if inner]
     found = []
     for theta in (first, *uniform[: opts.rescue_keep - 1]):
         theta = theta.copy()
