@@ -106,7 +106,7 @@ class SolveOptions:
     screen_iter: int = 6
     misfit: float = 0.06
     start_fringes: tuple[float, float] = (0.3, 20.0)
-    start_levels: int = 16
+    start_levels: int = 24
     start_iter: int = 20
     start_ftol: float = 1e-3
     scan: int = 20
