@@ -1144,7 +1144,9 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
         for delta in deltas:
             batch = make_tasks(delta, good)
             for task, k in zip(batch, good, strict=True):
+                # from the grain's forces; only the misfit's change with δ matters
                 task.start = start[k]
+                task.options = dataclasses.replace(task.options, max_iter=10, ftol=1e-5)
             refits = runner.map(_run_task, batch)
             out.append(np.median([(f.residual / f.gain) ** 2 if f.theta is not None else np.inf
                                   for f in refits]))
