@@ -46,6 +46,7 @@ Example (every key; those with a default may be left out)::
 
     [solve]
     preset = "balanced"         # "fast" | "balanced" | "accurate"
+    radius_fit_px = 1.0         # half range of the frame's radius-offset fit; 0: radii as detected
 """
 
 from __future__ import annotations
@@ -155,6 +156,7 @@ class Scene:
     blur_px: float = 0.0
     wall_positions_px: dict[str, float] = field(default_factory=dict)
     preset: str = "balanced"
+    radius_fit_px: float = 1.0
     source: str = "<in memory>"
 
     @property
@@ -180,7 +182,7 @@ class Scene:
             "material": {"fringe_value": self.fringe_value, "thickness": self.thickness},
             "images": {"layout": self.layout, "blur_px": self.blur_px},
             "size_classes": [{"name": c.name, "radius_px": c.radius_px} for c in self.size_classes],
-            "solve": {"preset": self.preset},
+            "solve": {"preset": self.preset, "radius_fit_px": self.radius_fit_px},
         }
         if self.expected_grains is not None:
             doc["scene"]["expected_grains"] = self.expected_grains
@@ -229,6 +231,9 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     fringe = im.choice("fringe_channel", CHANNELS, "green")
     if layout == "rgb" and particle == fringe:
         raise im.fail("fringe_channel", f"must differ from particle_channel ({particle!r})")
+    radius_fit = so.get("radius_fit_px", float, 1.0)
+    if radius_fit < 0:
+        raise so.fail("radius_fit_px", f"must be >= 0, got {radius_fit!r}")
     blur = im.get("blur_px", float, 0.0)
     if blur < 0:
         raise im.fail("blur_px", f"must be >= 0, got {blur!r}")
@@ -278,6 +283,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         size_classes=tuple(classes),
         wall_positions_px=wall_positions,
         preset=so.choice("preset", PRESETS, "balanced"),
+        radius_fit_px=radius_fit,
         source=source,
     )
     for reader in (s, m, im, so):

@@ -139,8 +139,10 @@ PRESETS = {
 
 
 def solve_options(preset: str | SolveOptions | Scene = "balanced", **changes) -> SolveOptions:
-    """The options of a preset name (or a scene's ``preset``), with keyword changes."""
+    """The options of a preset name (or a scene's ``preset`` and ``radius_fit_px``), with
+    keyword changes."""
     if isinstance(preset, Scene):
+        changes = {"radius_range": preset.radius_fit_px, **changes}
         preset = preset.preset
     if isinstance(preset, str):
         if preset not in PRESETS:

@@ -42,6 +42,7 @@ def test_good_scene_loads_with_defaults(tmp_path):
     assert scene.radii_px == (30.0, 42.0) and scene.friction == 0.5 and not scene.frictionless
     assert scene.layout == "pair" and scene.polariscope == "dark" and scene.walls
     assert scene.wall_positions_px == {"left": 10.0} and scene.blur_px == 0.7
+    assert scene.preset == "balanced" and scene.radius_fit_px == 1.0
 
 
 def test_round_trip_through_toml(tmp_path):
@@ -66,6 +67,8 @@ def test_round_trip_through_toml(tmp_path):
         (("blur_px = 0.7", "blur_px = -1"), r"images\.blur_px must be >= 0"),
         (("left = 10.0", "middle = 3.0"), r"walls\.middle is not a known key"),
         (("[scene]", "[scene]\nperiodic = true\nwalls = true"), r"scene\.walls cannot be true"),
+        (("left = 10.0", "left = 10.0\n[solve]\nradius_fit_px = -0.5"),
+         r"solve\.radius_fit_px must be >= 0"),
     ],
 )
 def test_bad_values_name_the_file_and_key(tmp_path, edit, message):
