@@ -123,7 +123,7 @@ class SolveOptions:
     coarse_ftol: float = 1e-3
     coarse_stride: int = 2
     rescue_rounds: int = 2
-    rescue_keep: int = 3
+    rescue_keep: int = 2
     misfit_noise: float = 3.0
     misfit_floor: float = 0.02
     radius_range: float = 1.0
@@ -134,7 +134,7 @@ PRESETS = {
                          rescue_rounds=1, rescue_keep=2),
     "balanced": SolveOptions(),
     "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, start_keep=2,
-                             ftol=1e-12, rescue_rounds=3),
+                             ftol=1e-12, rescue_rounds=3, rescue_keep=3),
 }
 
 
@@ -227,10 +227,11 @@ class GrainModel:
         )
         self.fraction = np.asarray(self.average.sum(axis=1)).ravel()
         # Jacobian at the pixels = [avg·diag(w_a) | avg·diag(w_b)] @ [A; B]: one sparse
-        # product whose values (one per column) are refilled at each evaluation.
+        # product whose values are refilled at each evaluation; in CSC each column (a
+        # sub-pixel sample) holds one entry, so its data are w_a then w_b in order.
         self._ab = np.ascontiguousarray(np.vstack((self.a, self.b)))
-        self._avg_ab = sp.hstack((self.average, self.average), format="csr")
-        self._avg_ab_col = self._avg_ab.indices.copy()
+        self._avg_ab = sp.hstack((self.average, self.average), format="csc")
+        self._avg_ab.sort_indices()
 
     def _blur(self, values: np.ndarray) -> np.ndarray:
         """Blur light-pixel values (n_light, C) on the patch, return them at the samples."""
@@ -256,10 +257,11 @@ class GrainModel:
             light = np.sin(phase) ** 2
             value = light if self.polariscope == "dark" else 1.0 - light
             sign = np.pi if self.polariscope == "dark" else -np.pi
-            w = np.where(delta > 0, sign * np.sin(2.0 * phase)
-                         / (np.where(delta > 0, delta, 1.0) * self.fringe_value), 0.0)
-            weights = np.concatenate((w * a, 4.0 * w * b)) / self.oversample**2
-            self._avg_ab.data = weights[self._avg_ab_col]
+            # sin 2πN vanishes with Δ: the guard only avoids 0/0
+            w = (sign / (self.fringe_value * self.oversample**2)) * np.sin(2.0 * phase) / (
+                np.maximum(delta, 1e-300))
+            np.multiply(w, a, out=self._avg_ab.data[: w.size])
+            np.multiply(w, 4.0 * b, out=self._avg_ab.data[w.size:])
             pixels = np.column_stack((self.average @ value, self._avg_ab @ self._ab))
         else:
             stacked = pe.intensity_from_order(self.order(theta), self.polariscope)[:, None]
@@ -1085,12 +1087,15 @@ def solve_frame(
         # (with the rescue) and flag against that limit.
         limit = _misfit_limit(fits, opts)
         if limit < opts.misfit:
+            first = opts.misfit  # fits above it had the rescue already: flag them only
             opts = dataclasses.replace(opts, misfit=limit)
-            high = [k for k, f in enumerate(fits)
-                    if f.theta is not None and f.residual > limit * f.gain]
+            high = [k for k, f in enumerate(fits) if f.theta is not None
+                    and limit * f.gain < f.residual <= first * f.gain]
             refits = runner.map(_run_task, tasks(*(levels or (None, None)), high))
             for k, new in zip(high, refits, strict=True):
-                fits[k] = new if new.cost < fits[k].cost else _poor(fits[k])
+                fits[k] = new if new.cost < fits[k].cost else fits[k]
+            fits = [_poor(f) if f.theta is not None and f.residual > limit * f.gain else f
+                    for f in fits]
         # Grains whose fit failed (poor_fit) restart from their neighbours' forces.
         rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
         for _ in range(opts.network_rounds):

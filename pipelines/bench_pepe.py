@@ -12,7 +12,9 @@ and photoforce here, and compares, on the grains with ≥ 2 contacts:
 - pepe "best": ``forceOptimize`` started from the true contact angles and
   directions and the true forces ±30 % (uniform, fixed seed);
 - photoforce ``solve_frame`` with the scene's preset (levels calibrated from the
-  image, serial; time per grain = frame time / grains with ≥ 2 contacts).
+  image, serial; time per grain = frame time / grains with ≥ 2 contacts; timed
+  before and after pepe, the mean used: the machine is shared and its speed
+  drifts).
 
 Conventions: pepe's (F, α, β_p) is photoforce's β = π/2 − β_p, f_n = F cos α,
 f_t = −F sin α (checked against pepe's ``genSyntheticResponse``); pepe's fSigma
@@ -201,8 +203,8 @@ def main(argv=None):
         if not paths:
             continue
         frames = {p: np.load(p) for p in paths}
-        pf_err, pf_sec = photoforce_errors(paths, args.max_grains, args.preset)
-        rows = [("photoforce " + args.preset, pf_err, pf_sec)]
+        pf_err, pf_before = photoforce_errors(paths, args.max_grains, args.preset)
+        rows = []
         for recipe in ("defaults", "best"):
             tmp = out.with_name(f"pepe_{camera}_{recipe}.json")
             cmd = [args.python, __file__, "--worker", recipe, str(tmp),
@@ -215,6 +217,12 @@ def main(argv=None):
                 continue
             err, sec = pepe_errors(json.loads(tmp.read_text()), frames)
             rows.append((f"pepe {recipe}", err, float(np.mean(sec))))
+        # photoforce timed again after pepe: the mean brackets pepe's run in time, so a
+        # drift of this shared machine's speed does not bias the ratio.
+        _, pf_after = photoforce_errors(paths, args.max_grains, args.preset)
+        pf_sec = 0.5 * (pf_before + pf_after)
+        rows.insert(0, ("photoforce " + args.preset, pf_err, pf_sec))
+        print(f"photoforce {camera}: {pf_before:.3f} s/grain before pepe, {pf_after:.3f} after")
         print(f"\n{camera}: {len(paths)} frames, ≤ {args.max_grains} grains each")
         print(f"{'method':22s} {'contacts':>8s} {'median':>8s} {'p95':>8s} {'s/grain':>8s} "
               f"{'time ratio':>10s}")
@@ -225,7 +233,9 @@ def main(argv=None):
             report["rows"].append({"camera": camera, "method": name, "contacts": int(err.size),
                                    "median_rel_err": float(np.median(err)),
                                    "p95_rel_err": float(np.percentile(err, 95)),
-                                   "seconds_per_grain": sec, "time_vs_photoforce": ratio})
+                                   "seconds_per_grain": sec, "time_vs_photoforce": ratio,
+                                   **({"photoforce_before_after": [pf_before, pf_after]}
+                                      if name.startswith("photoforce") else {})})
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"\nwrote {out}")
 
