@@ -649,9 +649,10 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
     :func:`_gradient_start`; then ``opts.rescue_rounds`` rounds in which each contact's
     load of the best minimum so far is scaled by 0.3, 0.6 and 1.5 in turn and the map
     refitted. A weak contact beside a strong one, or a grain past ~6 fringes where the
-    map aliases and blur erases the gradient, sits in such a second minimum. Returns
-    the ``opts.rescue_keep`` lowest distinct minima (a quarter fringe apart, and from
-    ``first``), balanced.
+    map aliases and blur erases the gradient, sits in such a second minimum. Yields,
+    after the sweeps and again after the rescalings, the ``opts.rescue_keep`` lowest
+    distinct minima not yet handed out (a quarter fringe apart, and from ``first``),
+    balanced: the caller stops once one fits.
     """
     d = 1 if frictionless else 2
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
@@ -678,6 +679,19 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
                 rest[c * d:(c + 1) * d] = 0.0
                 theta = rest + unit * levels[np.argmin(gmap.line_cost(rest, unit, levels))]
         found.append(refit(theta))
+    tried = [first]
+
+    def best_new():
+        keep = []
+        for _, p in sorted(found, key=lambda t: t[0]):
+            if all(np.abs(p - q).max() > 0.25 * f_1 for q in tried + keep):
+                keep.append(p)
+            if len(keep) == opts.rescue_keep:
+                break
+        tried.extend(keep)
+        return [_balanced(p, beta, scene.friction, frictionless) for p in keep]
+
+    yield best_new()
     for _ in range(opts.rescue_rounds):
         base = min(found, key=lambda t: t[0])[1]
         for c in range(beta.size):
@@ -685,14 +699,7 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
                 trial = base.copy()
                 trial[c * d:(c + 1) * d] *= factor
                 found.append(refit(trial))
-    found.sort(key=lambda t: t[0])
-    keep = []
-    for _, p in found:
-        if all(np.abs(p - q).max() > 0.25 * f_1 for q in [first, *keep]):
-            keep.append(p)
-        if len(keep) == opts.rescue_keep:
-            break
-    return [_balanced(p, beta, scene.friction, frictionless) for p in keep]
+    yield best_new()
 
 
 def _scale_scan(model, data, theta, levels, opts):
@@ -809,9 +816,11 @@ def solve_grain(
 
     best = fit_from(starts)
     if gmap is not None and opts.rescue_rounds and _misfit(best, problem) > opts.misfit:
-        rescue = _rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, frictionless)
-        if rescue:
-            best = min(best, fit_from(rescue), key=lambda run: run[1])
+        for rescue in _rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, frictionless):
+            if rescue:
+                best = min(best, fit_from(rescue), key=lambda run: run[1])
+            if _misfit(best, problem) <= opts.misfit:
+                break
     p, cost, r, j, converged = best
     return _finish(p, cost, r, j, converged, problem, model, beta, k, frictionless, opts,
                    window, keep_model, patch.shape)
