@@ -1090,8 +1090,14 @@ def solve_frame(
                     runner, lambda delta, which: tasks(*known, which, quick, delta),
                     order, calibration, opts)
             levels = levels or calibrate_levels(calibration)
-        all_grains = range(len(grains))
-        fits = runner.map(_run_task, tasks(*(levels or (None, None)), all_grains))
+            seeds = {k: (f.f_n, f.f_t) for k, f in zip(order, calibration, strict=True)
+                     if f.solved}
+        else:
+            seeds = {}
+        main = tasks(*(levels or (None, None)), range(len(grains)))
+        for k, start in seeds.items():  # calibration grains start from their fits
+            main[k].start = start
+        fits = runner.map(_run_task, main)
         # A misfit well above the frame's own noise is a wrong fringe branch: refit
         # (with the rescue) and flag against that limit.
         limit = _misfit_limit(fits, opts)
