@@ -428,7 +428,11 @@ def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
             except np.linalg.LinAlgError:
                 step = np.zeros_like(p)
             trial = project(p + step)
-            r_new, j_new = problem(trial)
+            step = trial - p
+            # the linear model's decrease: below the tolerance, no trial can do better
+            if -(2.0 * step @ grad + step @ hess @ step) <= ftol * cost:
+                return p, cost, r, j, True
+            r_new = problem(trial, jac=False)[0]  # the Jacobian only for a step taken
             cost_new = r_new @ r_new
             if cost_new < cost:
                 lam = max(lam / 3.0, 1e-10)
@@ -437,7 +441,8 @@ def _levenberg_marquardt(problem, p, mu, frictionless, max_iter, ftol):
             if lam > 1e10:
                 return p, cost, r, j, True
         decrease = cost - cost_new
-        p, r, j, cost = trial, r_new, j_new, cost_new
+        p, cost = trial, cost_new
+        r, j = problem(p)
         if decrease <= ftol * cost:
             return p, cost, r, j, True
     return p, cost, r, j, False
