@@ -743,7 +743,7 @@ def solve_grain(
     ``edge``: the grain is known to be cut by a wall or border (flagged, unsolved);
     ``keep_model``: store the fitted model patch (NaN off the fitted pixels);
     ``start``: (f_n, f_t) per contact (N) to start from instead of the gradient-map
-    start and sweep (NaN entries: 0, then the load balanced).
+    start (NaN entries: 0, then the load balanced; no rescue).
     Options default to the scene's preset.
     """
     opts = solve_options(scene if options is None else options)
@@ -1155,8 +1155,9 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
     inward) shifts the contact points and so the Flamant field that dominates near
     them. The calibration grains whose misfit is below twice ``misfit`` are refitted
     from their forces with every radius offset by δ ∈ ``opts.radius_range`` × (−1, −½,
-    0, ½, 1); a parabola through the lowest median squared misfit and its neighbours,
-    refined once on a grid a quarter as wide, gives δ. Returns (δ, the calibration fits
+    0, ½, 1) (extended by up to 2·``radius_range`` when the lowest is at an end); a
+    parabola through the lowest median squared misfit and its neighbours, refined once
+    on a grid a quarter as wide, gives δ. Returns (δ, the calibration fits
     at δ); (0, fits) when fewer than 3 grains qualify.
     """
     # A radius bias alone can lift the misfit past ``misfit``: accept up to twice that.
@@ -1187,7 +1188,15 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
         return float(np.clip(-b / (2 * a), deltas[i - 1], deltas[i + 1]))
 
     deltas = opts.radius_range * np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
-    delta = vertex(deltas, misfit(deltas))
+    grid = dict(zip(deltas, misfit(deltas)))
+    for _ in range(2):  # a minimum at the grid's end: extend the grid that way, twice at most
+        ends, best = (min(grid), max(grid)), min(grid, key=grid.get)
+        if best not in ends:
+            break
+        more = best + np.sign(best) * opts.radius_range * np.array([0.5, 1.0])
+        grid.update(zip(more, misfit(more)))
+    deltas = np.array(sorted(grid))
+    delta = vertex(deltas, np.array([grid[x] for x in deltas]))
     fine = delta + 0.25 * opts.radius_range * np.array([-0.5, 0.0, 0.5])
     delta = vertex(fine, misfit(fine))
     batch = make_tasks(delta, order)

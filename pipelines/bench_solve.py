@@ -321,13 +321,15 @@ def pegs_report(path: str, docs: Path, out: Path) -> None:
 
     report = {"image": path, "grains": len(g_out), "solved": int(show.sum()),
               "contacts": int(c_out["contact_id"].nunique()),
-              "cpu_seconds": seconds, "i0": i0, "background": bg, "per_grain": per_grain}
+              "cpu_seconds": seconds, "i0": i0, "background": bg,
+              "radius_offset_px": float(g_out["radius_offset_px"].iloc[0]), "per_grain": per_grain}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"{'id':>3s} {'flag':18s} {'z':>2s} {'fit rms':>8s} {'|ΣF|/Σf_n':>10s} {'cond':>8s}")
     for p in per_grain:
         print(f"{p['id']:3d} {p['flag'][:18]:18s} {p['n_contacts']:2d} {p['fit_residual']:8.4f} "
               f"{p['net_force_over_sum_fn']:10.4f} {p['cond']:8.1f}")
+    print(f"radius offset fitted to the fringes: {report['radius_offset_px']:+.2f} px")
     print(f"{int(show.sum())}/{len(g_out)} grains solved in {seconds:.1f} s CPU; wrote "
           f"{docs / 'pegs_force_overlay.png'}, {docs / 'pegs_fit_panel.png'}, {out}")
 
