@@ -1188,13 +1188,13 @@ def _fit_radius_offset(runner, make_tasks, order, fits, opts):
         return float(np.clip(-b / (2 * a), deltas[i - 1], deltas[i + 1]))
 
     deltas = opts.radius_range * np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
-    grid = dict(zip(deltas, misfit(deltas)))
+    grid = dict(zip(deltas, misfit(deltas), strict=True))
     for _ in range(2):  # a minimum at the grid's end: extend the grid that way, twice at most
         ends, best = (min(grid), max(grid)), min(grid, key=grid.get)
         if best not in ends:
             break
         more = best + np.sign(best) * opts.radius_range * np.array([0.5, 1.0])
-        grid.update(zip(more, misfit(more)))
+        grid.update(zip(more, misfit(more), strict=True))
     deltas = np.array(sorted(grid))
     delta = vertex(deltas, np.array([grid[x] for x in deltas]))
     fine = delta + 0.25 * opts.radius_range * np.array([-0.5, 0.0, 0.5])
