@@ -89,7 +89,8 @@ class SolveOptions:
     each contact point, radius max(contact_px, contact_frac·r) (px);
     balance_weight: weight of the balance rows (fractions of full scale per f_1,
     times √n); ftol: relative cost decrease that ends a run (coarse_ftol, if larger,
-    for the pixel-centre continuation that the sub-pixel polish follows); max_saturated:
+    for the pixel-centre fit that the sub-pixel polish follows, which uses every
+    ``coarse_stride``-th row and column of the fitted pixels); max_saturated:
     largest fraction of saturated pixels still fitted (they are left out);
     min_pixels: fewest pixels a grain needs; max_cond: condition number above
     which a fit is flagged ``ill_conditioned`` (forces kept, with their errors);
@@ -102,30 +103,30 @@ class SolveOptions:
     stride: int = 1
     max_pixels: int = 6000
     max_iter: int = 30
+    ftol: float = 1e-7
+    coarse_ftol: float = 1e-3
+    coarse_stride: int = 2
     restarts: int = 1
     screen_iter: int = 6
-    misfit: float = 0.06
+    scan: int = 20
     start_fringes: tuple[float, float] = (0.3, 20.0)
     start_levels: int = 24
+    start_keep: int = 1
     start_iter: int = 20
     start_ftol: float = 1e-3
-    scan: int = 20
+    rescue_rounds: int = 2
+    rescue_keep: int = 2
+    misfit: float = 0.06
+    misfit_noise: float = 3.0
+    misfit_floor: float = 0.02
     rim_px: float = 1.5
     contact_px: float = 3.0
     contact_frac: float = 0.1
     balance_weight: float = 0.02
-    ftol: float = 1e-7
     max_saturated: float = 0.25
     min_pixels: int = 20
     max_cond: float = 1e6
     network_rounds: int = 2
-    start_keep: int = 1
-    coarse_ftol: float = 1e-3
-    coarse_stride: int = 2
-    rescue_rounds: int = 2
-    rescue_keep: int = 2
-    misfit_noise: float = 3.0
-    misfit_floor: float = 0.02
     radius_range: float = 1.0
 
 
