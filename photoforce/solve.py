@@ -131,8 +131,8 @@ class SolveOptions:
 
 
 PRESETS = {
-    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, coarse_ftol=0.0,
-                         rescue_rounds=1, rescue_keep=2),
+    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, rescue_rounds=1,
+                         rescue_keep=1),
     "balanced": SolveOptions(),
     "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, start_keep=2,
                              ftol=1e-12, rescue_rounds=3, rescue_keep=3),
