@@ -219,8 +219,7 @@ def test_many_fringes_diametric_load():
     image, cx, cy = render_grain(beta, [f, f], [0, 0], 30, scene)
     fit = solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0)
     err = np.abs(fit.f_n / f - 1)
-    assert (np.max(err) < 0.01 and fit.flag == "") or fit.flag != ""
-    assert np.all(np.isfinite(fit.f_n))
+    assert np.max(err) < 1e-3 and fit.flag == ""
 
 
 def test_forces_near_zero_are_finite_and_small():
