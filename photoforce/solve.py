@@ -1098,17 +1098,18 @@ def solve_frame(
             levels = levels or calibrate_levels(calibration)
             seeds = {k: (f.f_n, f.f_t) for k, f in zip(order, calibration, strict=True)
                      if f.solved}
+            first = _misfit_limit(calibration, opts)  # their noise: a first poor-fit limit
         else:
-            seeds = {}
-        main = tasks(*(levels or (None, None)), range(len(grains)))
+            seeds, first = {}, opts.misfit
+        main = tasks(*(levels or (None, None)), range(len(grains)),
+                     dataclasses.replace(opts, misfit=first))
         for k, start in seeds.items():  # calibration grains start from their fits
             main[k].start = start
         fits = runner.map(_run_task, main)
         # A misfit well above the frame's own noise is a wrong fringe branch: refit
-        # (with the rescue) and flag against that limit.
+        # (with the rescue) those not rescued at that limit yet, and flag against it.
         limit = _misfit_limit(fits, opts)
         if limit < opts.misfit:
-            first = opts.misfit  # fits above it had the rescue already: flag them only
             opts = dataclasses.replace(opts, misfit=limit)
             high = [k for k, f in enumerate(fits) if f.theta is not None
                     and limit * f.gain < f.residual <= first * f.gain]
