@@ -13,7 +13,8 @@ error of the force direction, the fraction of grains flagged, NaN forces without
 a reason (must be 0), the same errors on stiff grains (≥ 6 fringes), and the
 time per grain — CPU seconds of this process (``time.process_time``; the machine
 is shared, so wall clock says little about the code). A second table times
-``solve_grain`` on isolated r = 30 px grains with 4 contacts. Run::
+``solve_grain`` on isolated r = 30 px grains with 4 contacts (presets interleaved,
+each grain's best of 3 runs). Run::
 
     python pipelines/bench_solve.py --out out/bench_solve.json [--save-frames out/bench_frames]
 
@@ -167,11 +168,11 @@ def run_frames(frames, radius, presets, cameras, seed, save_dir):
     return rows
 
 
-def single_grain_timing(presets, seed, n=12, radius=30.0):
-    """solve_grain time per grain (ms) on isolated r = 30 px grains with 4 contacts."""
+def single_grain_timing(presets, seed, n=12, radius=30.0, repeats=3):
+    """solve_grain time per grain (ms) on isolated r = 30 px grains with 4 contacts: the
+    median over grains of each grain's fastest of ``repeats`` runs."""
     rng = np.random.default_rng(seed)
     camera = Camera()
-    out = []
     loads = []
     for _ in range(n):
         while True:
@@ -195,20 +196,21 @@ def single_grain_timing(presets, seed, n=12, radius=30.0):
                             "beta": beta, "f_n": f_n, "f_t": f_t})
         frame = synth.render_frame(g, con, scene, (size, size), camera=camera, seed=k)
         images.append(frame.fringe / camera.full_scale)
-    for preset in presets:
-        scene = scene_for(radius, camera, preset)
-        solve.solve_grain(images[0], c, c, radius, loads[0][0], scene, gain=camera.gain,
-                          background=camera.background)  # warm the G² table cache
-        times, errs = [], []
-        for image, (beta, f_n, f_t) in zip(images, loads, strict=True):
-            start = time.process_time()
-            fit = solve.solve_grain(image, c, c, radius, beta, scene, gain=camera.gain,
-                                    background=camera.background)
-            times.append(time.process_time() - start)
-            errs.append(np.median(np.hypot(fit.f_n - f_n, fit.f_t - f_t) / np.hypot(f_n, f_t)))
-        out.append({"preset": preset, "grains": n, "median_ms": 1e3 * float(np.median(times)),
-                    "median_rel_err": float(np.nanmedian(errs))})
-    return out
+    # Presets interleaved, each grain's best of ``repeats`` runs: this machine's speed drifts.
+    times = {preset: np.full(n, np.inf) for preset in presets}
+    errs = {preset: np.zeros(n) for preset in presets}
+    for _ in range(repeats):
+        for preset in presets:
+            scene = scene_for(radius, camera, preset)
+            for k, (image, (beta, f_n, f_t)) in enumerate(zip(images, loads, strict=True)):
+                start = time.process_time()
+                fit = solve.solve_grain(image, c, c, radius, beta, scene, gain=camera.gain,
+                                        background=camera.background)
+                times[preset][k] = min(times[preset][k], time.process_time() - start)
+                errs[preset][k] = np.median(np.hypot(fit.f_n - f_n, fit.f_t - f_t)
+                                            / np.hypot(f_n, f_t))
+    return [{"preset": preset, "grains": n, "median_ms": 1e3 * float(np.median(times[preset])),
+             "median_rel_err": float(np.nanmedian(errs[preset]))} for preset in presets]
 
 
 def print_table(rows, single):
