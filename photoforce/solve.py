@@ -623,25 +623,25 @@ def _gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless
     """
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
     gmap = _GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
-    normal = gmap if frictionless else gmap.normal()
-    iters = min(opts.max_iter, opts.start_iter)
-    if normal.data.size <= gmap.m:
+    if gmap.data.size <= gmap.m:
         f_n = np.full(beta.size, f_1)
-    else:
-        scan = _uniform_scan(normal, beta, f_1, opts)
-        keep = scan[: max(opts.start_keep, 1)]
-        if not any(inner for inner, _ in keep):  # the lowest load alone: blur also
-            keep += [m for m in scan if m[0]][:1]  # flattens a stiff grain's map
-        starts = [f_n for _, f_n in keep]
-        runs = [_levenberg_marquardt(normal, s, scene.friction, True, iters, opts.start_ftol)
-                for s in starts]
-        f_n = min(runs, key=lambda run: run[1])[0]
+        return gmap, f_n if frictionless else pe.pack_forces(f_n, 0.0)
+    normal = gmap if frictionless else gmap.normal()
+    scan = _uniform_scan(normal, beta, f_1, opts)
+    keep = scan[: max(opts.start_keep, 1)]
+    if not any(inner for inner, _ in keep):  # the lowest load alone: blur also
+        keep += [m for m in scan if m[0]][:1]  # flattens a stiff grain's map
+    f_n = min((_fit_map(normal, s, scene, opts, True) for _, s in keep), key=lambda t: t[0])[1]
     if frictionless:
         return gmap, f_n
-    if normal.data.size <= gmap.m:
-        return gmap, pe.pack_forces(f_n, 0.0)
-    return gmap, _levenberg_marquardt(gmap, pe.pack_forces(f_n, 0.0), scene.friction, False,
-                                      iters, opts.start_ftol)[0]
+    return gmap, _fit_map(gmap, pe.pack_forces(f_n, 0.0), scene, opts, False)[1]
+
+
+def _fit_map(gmap, theta, scene, opts, frictionless):
+    """(misfit, θ) of the gradient map's LM fit from θ (``opts.start_iter``, ``start_ftol``)."""
+    p, cost, *_ = _levenberg_marquardt(gmap, theta, scene.friction, frictionless,
+                                       min(opts.max_iter, opts.start_iter), opts.start_ftol)
+    return cost, p
 
 
 def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
@@ -663,12 +663,9 @@ def _rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
     d = 1 if frictionless else 2
     f_1 = pe.force_from_fringes(1.0, 2 * r_px * scene.meters_per_pixel, scene.fringe_value)
     levels = np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
-    iters = min(opts.max_iter, opts.start_iter)
 
     def refit(theta):
-        p, cost, *_ = _levenberg_marquardt(gmap, theta, scene.friction, frictionless, iters,
-                                           opts.start_ftol)
-        return cost, p
+        return _fit_map(gmap, theta, scene, opts, frictionless)
 
     uniform = [f_n if frictionless else pe.pack_forces(f_n, 0.0)
                for inner, f_n in _uniform_scan(gmap, beta, f_1, opts, d) if inner]
