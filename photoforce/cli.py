@@ -16,14 +16,19 @@ from photoforce.config import ConfigError, load_scene
 
 def _run(args: argparse.Namespace) -> int:
     from photoforce.executor import make_executor
+    from photoforce.io import list_frames
     from photoforce.pipeline import run_folder
+    from photoforce.progress import RunProgress
 
     folder = Path(args.folder)
     scene_path = Path(args.scene) if args.scene else folder / "scene.toml"
     scene = load_scene(scene_path)
     out = Path(args.out) if args.out else folder.parent / f"{folder.name}_out"
-    with make_executor(args.executor) as executor:
-        summary = run_folder(folder, out, scene, executor=executor, resume=not args.no_resume)
+    total = len(list_frames(folder, scene))
+    with make_executor(args.executor) as executor, RunProgress(
+            total, bars=False if args.quiet else None) as progress:
+        summary = run_folder(folder, out, scene, executor=executor, resume=not args.no_resume,
+                             progress=progress)
     failed = summary[summary["status"] == "error"]
     print(
         f"{len(summary)} frame(s): {len(summary) - len(failed)} done, {len(failed)} failed; "
@@ -83,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
         "tensors and stress correlations.",
     )
     parser.add_argument("--version", action="version", version=f"photoforce {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log each stage")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log each stage of each frame with its time")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     run = sub.add_parser("run", help="reduce a biax image folder: detect, contacts, forces, stress")
@@ -98,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--no-resume", action="store_true", help="redo frames whose outputs already exist"
+    )
+    run.add_argument(
+        "-q", "--quiet", action="store_true",
+        help="no progress bars: one plain line per frame (also what a non-terminal gets)",
     )
     run.set_defaults(handler=_run)
 

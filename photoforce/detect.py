@@ -364,6 +364,25 @@ def detect_disks(particle_image: np.ndarray, scene: Scene, *, walls=None) -> pd.
     return grains
 
 
+def detect_frame(particle_image: np.ndarray, scene: Scene) -> tuple[pd.DataFrame, dict[str, float]]:
+    """Disks and walls of one particle image, in the order they depend on each other.
+
+    The one detection entry point: disks first (their outermost rims bound the bands
+    searched for walls), then the walls (only when the scene has walls), then the
+    ``edge`` flags against the border and the walls. Returns ``(grains, walls)``;
+    ``walls`` is {} for a scene without walls. Raises ``ValueError`` naming the scene
+    when no disk of the scene's size classes is found.
+    """
+    grains = detect_disks(particle_image, scene)
+    if len(grains) == 0:
+        raise ValueError(f"no disks of radius {', '.join(f'{r:g}' for r in scene.radii_px)} px "
+                         f"found (scene {scene.source})")
+    walls = detect_walls(particle_image, scene, grains=grains) if scene.walls else {}
+    if walls:
+        grains = mark_edges(grains, np.shape(particle_image), scene, walls)
+    return grains, walls
+
+
 def detect_walls(particle_image: np.ndarray, scene: Scene, *, grains=None) -> dict[str, float]:
     """Inner faces (px) of the straight walls: {"left": x, "right": x, "top": y, "bottom": y}.
 

@@ -1,11 +1,13 @@
 """One executor interface for per-item work: serial, local processes, or dask.distributed.
 
-Every executor has ``map(fn, items) -> list`` that returns ``[fn(x) for x in items]``
-in input order. ``fn`` must be a module-level (picklable) function and must not
-depend on global random state, so that results are bit-identical whichever
-executor runs them (DESIGN.md §7). The solver maps over grains, the pipeline over
-frames. Use :func:`make_executor` to build one from a name such as ``"serial"``,
-``"processes"``, ``"processes:4"`` or ``"dask://scheduler:8786"``.
+Every executor has ``map(fn, items, progress=None) -> list`` that returns
+``[fn(x) for x in items]`` in input order, calling ``progress(n)`` as n more items
+are done (for a progress bar; it never changes the results). ``fn`` must be a
+module-level (picklable) function and must not depend on global random state, so
+that results are bit-identical whichever executor runs them (DESIGN.md §7). The
+solver maps over grains, the pipeline over frames. Use :func:`make_executor` to
+build one from a name such as ``"serial"``, ``"processes"``, ``"processes:4"`` or
+``"dask://scheduler:8786"``.
 """
 
 from __future__ import annotations
@@ -15,12 +17,21 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 
 
+def _reporting(results: Iterable, progress: Callable[[int], None] | None) -> Iterable:
+    """The results as they come, calling ``progress(1)`` after each."""
+    for result in results:
+        yield result
+        if progress is not None:
+            progress(1)
+
+
 class Executor:
     """Runs ``fn`` over items; subclasses decide where. Use as a context manager to free workers."""
 
     name = "base"
 
-    def map(self, fn: Callable, items: Iterable) -> list:
+    def map(self, fn: Callable, items: Iterable, progress: Callable[[int], None] | None = None
+            ) -> list:
         raise NotImplementedError
 
     def close(self) -> None:
@@ -38,8 +49,8 @@ class SerialExecutor(Executor):
 
     name = "serial"
 
-    def map(self, fn, items):
-        return [fn(x) for x in items]
+    def map(self, fn, items, progress=None):
+        return list(_reporting(map(fn, items), progress))
 
 
 class ProcessExecutor(Executor):
@@ -58,14 +69,14 @@ class ProcessExecutor(Executor):
         self.chunksize = chunksize
         self._pool: ProcessPoolExecutor | None = None
 
-    def map(self, fn, items):
+    def map(self, fn, items, progress=None):
         items = list(items)
         if not items:
             return []
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers)
         chunk = self.chunksize or max(1, len(items) // (4 * self.workers))
-        return list(self._pool.map(fn, items, chunksize=chunk))
+        return list(_reporting(self._pool.map(fn, items, chunksize=chunk), progress))
 
     def close(self):
         if self._pool is not None:
@@ -91,10 +102,13 @@ class DaskExecutor(Executor):
         self._own = client is None
         self.client = client if client is not None else Client(address)
 
-    def map(self, fn, items):
+    def map(self, fn, items, progress=None):
         items = list(items)
         futures = self.client.map(fn, items, pure=False)
-        return self.client.gather(futures)
+        results = self.client.gather(futures)
+        if progress is not None:
+            progress(len(results))
+        return results
 
     def close(self):
         if self._own:

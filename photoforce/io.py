@@ -297,6 +297,32 @@ def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) ->
     )
 
 
+def frame_from_arrays(name: str, fringe: np.ndarray, particle: np.ndarray) -> Frame:
+    """A :class:`Frame` from two images in memory: uint8/uint16 counts or floats in [0, 1].
+
+    Float images are taken as fractions of full scale (bit depth 16, saturated where
+    ≥ 1); a shape or dtype mismatch, a colour array or values outside [0, 1] is a
+    one-line :class:`FrameError`.
+    """
+    fringe, particle = np.asarray(fringe), np.asarray(particle)
+    if fringe.ndim != 2 or fringe.shape != particle.shape:
+        raise FrameError(f"{name}: fringe {fringe.shape} and particle {particle.shape} images "
+                         "must be 2-D and of one shape")
+    if fringe.dtype in (np.uint8, np.uint16) and particle.dtype == fringe.dtype:
+        full = float(np.iinfo(fringe.dtype).max)
+        return Frame(name=name, paths=(), fringe=fringe / full, particle=particle / full,
+                     bit_depth=8 if fringe.dtype == np.uint8 else 16, saturated=fringe == full)
+    if fringe.dtype.kind != "f" or particle.dtype.kind != "f":
+        raise FrameError(f"{name}: images must both be uint8, both uint16, or float in [0, 1]; "
+                         f"got {fringe.dtype} and {particle.dtype}")
+    for what, image in (("fringe", fringe), ("particle", particle)):
+        if not (np.isfinite(image).all() and image.min() >= 0.0 and image.max() <= 1.0):
+            raise FrameError(f"{name}: {what} image must be finite and in [0, 1] "
+                             "(fractions of full scale)")
+    return Frame(name=name, paths=(), fringe=fringe.astype(float),
+                 particle=particle.astype(float), bit_depth=16, saturated=fringe >= 1.0)
+
+
 def iter_frames(folder: str | Path, scene):
     """Yield ``(ref, Frame or FrameError)`` for each frame of a folder, in order.
 

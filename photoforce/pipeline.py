@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from photoforce import contacts as contact_stage
-from photoforce import correlation, detect, io, solve, stress, theory, track
+from photoforce import correlation, io, stress, theory, track
+from photoforce.api import reduce_frame, summary_row
 from photoforce.config import Scene
 from photoforce.executor import Executor, SerialExecutor
+from photoforce.progress import RunProgress
 from photoforce.store import read_store, write_store
-from photoforce.tables import WALL
 
 log = logging.getLogger(__name__)
 
@@ -42,70 +42,54 @@ def frame_stages(scene: Scene) -> list[str]:
     return stages + ["detect", "contacts", "solve", "stress"]
 
 
-def _stressed(grains: pd.DataFrame, contacts: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Grain stress where every contact of a grain was solved; NaN for the other grains.
+def process_frame(frame: io.Frame, scene: Scene, out_dir: Path, executor: Executor, *,
+                  read_seconds: float = 0.0, progress=None) -> dict:
+    """Reduce one frame (:func:`photoforce.api.reduce_frame`) and write its outputs.
 
-    Returns the grain table with the tensor columns and ``stress_valid``, and the
-    whole-frame stress over the valid grains.
+    The tables are written first and the store last: a store that exists marks
+    the frame's outputs complete (resume trusts it). Returns the summary row.
     """
-    solved = contacts["solved"].to_numpy(dtype=bool)
-    valid = (grains["flag"] == "") & ~grains["id"].isin(contacts.loc[~solved, "i"])
-    used = contacts[solved & contacts["i"].isin(grains.loc[valid, "id"])]
-    per_grain = stress.grain_stress(grains[["id", "x", "y", "r"]], used)
-    per_grain = per_grain[valid.to_numpy()]
-    columns = ["sxx", "sxy", "syx", "syy", "gamma", "tau", "angle"]
-    merged = grains.merge(per_grain[["id"] + columns], on="id", how="left")
-    merged["stress_valid"] = valid.to_numpy()
-    whole = stress.frame_stress(per_grain) if len(per_grain) else pd.DataFrame()
-    return merged, whole
-
-
-def process_frame(frame: io.Frame, scene: Scene, out_dir: Path, executor: Executor) -> dict:
-    """Run the stages after reading on one frame and write its outputs; returns a summary row."""
-    start = time.perf_counter()
-    grains = detect.detect_disks(frame.particle, scene)
-    walls = detect.detect_walls(frame.particle, scene, grains=grains) if scene.walls else None
-    grains = detect.mark_edges(grains, frame.particle.shape, scene, walls)
-    found = contact_stage.find_contacts(grains, frame.fringe, scene, walls=walls)
-    grains, contacts = solve.solve_frame(
-        frame.fringe, grains, found, scene, executor=executor, saturated=frame.saturated
-    )
-    grains, whole = _stressed(grains, contacts)
+    result = reduce_frame(frame, scene, executor=executor, progress=progress)
+    result.stage_seconds["read"] = read_seconds
+    row = result.summary()
+    io.write_csv(out_dir / "tables" / f"{frame.name}_grains.csv", result.grains)
+    io.write_csv(out_dir / "tables" / f"{frame.name}_contacts.csv", result.contacts)
     meta = {
         "scene_toml": scene.to_toml(),
         "stages": frame_stages(scene),
         "source": [str(p) for p in frame.paths],
-        "walls_px": walls or {},
+        "walls_px": result.walls,
+        "stage_seconds": result.stage_seconds,
+        "summary": row,
     }
     write_store(
         out_dir / "frames" / f"{frame.name}.h5",
-        {"grains": grains, "contacts": contacts, "frame": whole},
+        {"grains": result.grains, "contacts": result.contacts, "frame": result.stress},
         meta,
     )
-    io.write_csv(out_dir / "tables" / f"{frame.name}_grains.csv", grains)
-    io.write_csv(out_dir / "tables" / f"{frame.name}_contacts.csv", contacts)
-    row = whole.iloc[0] if len(whole) else {}
-    return {
-        "frame": frame.name,
-        "status": "ok",
-        "message": "",
-        "n_grains": len(grains),
-        "n_contacts": int((contacts["j"] != WALL).sum() // 2 + (contacts["j"] == WALL).sum()),
-        "n_flagged": int((grains["flag"] != "").sum()),
-        "gamma": float(row.get("gamma", np.nan)),
-        "tau": float(row.get("tau", np.nan)),
-        "seconds": round(time.perf_counter() - start, 3),
-    }
+    return row
 
 
-def _finished(store: Path, scene: Scene) -> bool:
-    if not store.exists():
-        return False
+def _resumed_row(out_dir: Path, name: str, scene: Scene) -> dict | None:
+    """The summary row of a frame done before with this scene, or None to redo it.
+
+    Done means: the store exists, is readable, was made with the same scene, and the
+    frame's tables exist beside it.
+    """
+    store = out_dir / "frames" / f"{name}.h5"
+    tables = [out_dir / "tables" / f"{name}_{t}.csv" for t in ("grains", "contacts")]
+    if not store.exists() or not all(t.exists() for t in tables):
+        return None
     try:
-        _, meta = read_store(store)
+        stored, meta = read_store(store)
     except ValueError:
-        return False
-    return meta.get("scene_toml") == scene.to_toml()
+        return None
+    if meta.get("scene_toml") != scene.to_toml():
+        return None
+    row = meta.get("summary") or summary_row(name, stored["grains"], stored["contacts"],
+                                             stored["frame"], meta.get("stage_seconds", {}),
+                                             friction=scene.friction)
+    return {**row, "message": "resumed: done before"}
 
 
 def run_folder(
@@ -115,25 +99,42 @@ def run_folder(
     *,
     executor: Executor | None = None,
     resume: bool = True,
+    progress: RunProgress | None = None,
 ) -> pd.DataFrame:
-    """Reduce every frame of ``folder`` into ``out_dir``; returns the summary table."""
+    """Reduce every frame of ``folder`` into ``out_dir``; returns the summary table.
+
+    ``progress``: where to show progress (:class:`photoforce.progress.RunProgress`);
+    None shows nothing. Every frame has its full row in the summary, whether it was
+    reduced now or resumed from an earlier run with the same scene.
+    """
     folder, out_dir = Path(folder), Path(out_dir)
     executor = executor or SerialExecutor()
     io.atomic_write_text(out_dir / "scene.toml", scene.to_toml())
     rows = []
-    for ref, frame in io.iter_frames(folder, scene):
-        store = out_dir / "frames" / f"{ref.name}.h5"
-        if resume and _finished(store, scene):
-            log.info("%s: done before, skipped", ref.name)
-            rows.append({"frame": ref.name, "status": "ok", "message": "done before"})
-            continue
+    frames = io.iter_frames(folder, scene)
+    while True:
+        start = time.perf_counter()
         try:
-            if isinstance(frame, io.FrameError):
-                raise frame
-            rows.append(process_frame(frame, scene, out_dir, executor))
-        except (ValueError, OSError) as exc:
-            log.warning("%s: %s", ref.name, exc)
-            rows.append({"frame": ref.name, "status": "error", "message": str(exc)})
+            ref, frame = next(frames)
+        except StopIteration:
+            break
+        read_seconds = time.perf_counter() - start
+        row = _resumed_row(out_dir, ref.name, scene) if resume else None
+        if row is not None:
+            log.info("%s: done before, resumed", ref.name)
+        else:
+            try:
+                if isinstance(frame, io.FrameError):
+                    raise frame
+                log.info("%s: read %.2f s", ref.name, read_seconds)
+                row = process_frame(frame, scene, out_dir, executor, read_seconds=read_seconds,
+                                    progress=progress.grains(ref.name) if progress else None)
+            except (ValueError, OSError) as exc:
+                log.warning("%s: %s", ref.name, exc)
+                row = {"frame": ref.name, "status": "error", "message": str(exc)}
+        rows.append(row)
+        if progress:
+            progress.frame_done(row)
     summary = pd.DataFrame(rows)
     good = summary.loc[summary["status"] == "ok", "frame"].tolist()
     if len(good) > 1:
@@ -165,8 +166,8 @@ def correlate_state(
 ) -> tuple[dict[str, pd.DataFrame], dict]:
     """S(q)K(γ) of frames of one state, each a (grains, contacts) pair with forces.
 
-    Grain stress comes from :func:`stress.grain_stress`; only grains with every
-    contact solved enter (``stress_valid`` where present). The analysed window is
+    Grain stress comes from :func:`stress.grain_stress` on the grains whose stress is
+    measured (:func:`stress.stress_inputs`: every valid contact solved). The analysed window is
     the open rectangle that the grain centres of every frame fill (Hann taper,
     trusted q > 2π/L), in the principal frame of the summed Σ. Returns the tables
     ``radial`` (S and S·K against qD) and ``cuts`` (along qx′ = 0 and qy′ = 0),
@@ -174,11 +175,8 @@ def correlate_state(
     """
     per_frame, whole = [], []
     for grains, contacts in frames:
-        valid = np.ones(len(grains), dtype=bool)
-        if "stress_valid" in grains:
-            valid = grains["stress_valid"].to_numpy(dtype=bool)
-        used = contacts[contacts["i"].isin(grains["id"][valid]) & np.isfinite(contacts["f_n"])]
-        table = stress.grain_stress(grains[["id", "x", "y", "r"]], used)[valid]
+        known, used = stress.stress_inputs(grains, contacts)
+        table = stress.grain_stress(grains.loc[known, ["id", "x", "y", "r"]], used)
         per_frame.append(table)
         whole.append(stress.frame_stress(table))
     lo = np.max([[t["x"].min(), t["y"].min()] for t in per_frame], axis=0)

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -1004,6 +1005,7 @@ def solve_frame(
     background: float | None = None,
     calibration_grains: int = 12,
     keep_model: bool = False,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Contact forces of one frame: per-grain fits, then reciprocity over the network.
 
@@ -1020,6 +1022,8 @@ def solve_frame(
     poor-fit limit becomes ``misfit_noise`` × the frame's median misfit (not below
     ``misfit_floor``), grains above it are refitted with the rescue, and poor fits
     restart from their neighbours' reconciled forces (``network_rounds``).
+    ``progress(done, total)`` is called as grains finish their main-pass fit (a
+    progress bar's hook: ``done`` of ``total = len(grains)``).
 
     Returns ``(grains_out, contacts_out)``. Grain columns added: solved, flag
     ("" or comma-separated reasons: no_contacts, one_contact, edge, saturated,
@@ -1041,7 +1045,7 @@ def solve_frame(
                                    executor=executor, saturated=saturated, options=options,
                                    gain=gain, background=background,
                                    calibration_grains=calibration_grains,
-                                   keep_model=keep_model)
+                                   keep_model=keep_model, progress=progress)
         rest = contacts[~keep].assign(f_n=np.nan, f_t=np.nan, f_n_err=np.nan, f_t_err=np.nan,
                                       sides=0, f_n_fit=np.nan, f_t_fit=np.nan, solved=False,
                                       flag="not a contact (valid=False): not fitted")
@@ -1102,7 +1106,13 @@ def solve_frame(
                      dataclasses.replace(opts, misfit=first))
         for k, start in seeds.items():  # calibration grains start from their fits
             main[k].start = start
-        fits = runner.map(_run_task, main)
+        done = [0]
+
+        def advance(n):
+            done[0] += n
+            progress(done[0], len(main))
+
+        fits = runner.map(_run_task, main, progress=advance if progress else None)
         # A misfit well above the frame's own noise is a wrong fringe branch: refit
         # (with the rescue) those not rescued at that limit yet, and flag against it.
         limit = _misfit_limit(fits, opts)

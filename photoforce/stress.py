@@ -115,6 +115,60 @@ def grain_stress(
     return pd.concat(parts, ignore_index=True)
 
 
+def stress_inputs(grains: pd.DataFrame, contacts: pd.DataFrame) -> tuple[np.ndarray, pd.DataFrame]:
+    """The grains whose stress is measured, and the contact rows their stress is made of.
+
+    The rule (``photoforce.tables``, "stage contract"): a grain's Σ_i is known when
+    every one of its *valid* contacts is solved and the grain is not cut by the
+    image border or a wall (``edge``: contacts may lie outside the image). Rejected
+    candidates (``valid`` False) are not contacts and do not count; a grain with no
+    valid contact carries no force (Σ_i = 0, a rattler: measured, not missing).
+    Tables without ``valid``/``solved``/``edge`` (simulations, truth tables) count
+    every row as valid and solved when its force is finite.
+
+    Returns ``(known, used)``: a bool array over the grain rows, and the solved valid
+    contact rows acting on those grains (input for :func:`grain_stress`).
+    """
+    n = len(contacts)
+    valid = contacts["valid"].to_numpy(dtype=bool) if "valid" in contacts else np.ones(n, bool)
+    finite = np.isfinite(contacts["f_n"].to_numpy(dtype=float)) & np.isfinite(
+        contacts["f_t"].to_numpy(dtype=float))
+    solved = finite & (contacts["solved"].to_numpy(dtype=bool) if "solved" in contacts else True)
+    missing = contacts.loc[valid & ~solved, "i"]
+    known = ~grains["id"].isin(missing).to_numpy()
+    if "edge" in grains:
+        known &= ~grains["edge"].to_numpy(dtype=bool)
+    used = contacts[valid & solved & contacts["i"].isin(grains["id"][known]).to_numpy()]
+    return known, used
+
+
+def measured_stress(
+    grains: pd.DataFrame, contacts: pd.DataFrame
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Σ_i of the grains whose stress is measured (:func:`stress_inputs`), and the frame's Σ.
+
+    Returns the grain table with ``sxx, sxy, syx, syy, gamma, tau, angle`` (N·m; NaN
+    where not measured) and ``stress_valid`` added, and the :func:`frame_stress` row(s)
+    over the measured grains (an empty table when there are none). The frame sum
+    leaves out unmeasured grains: compare ``n_grains`` of the frame row with the grain
+    count before reading it as the whole packing's stress.
+    """
+    known, used = stress_inputs(grains, contacts)
+    columns = [c for c in ("frame", "id", "x", "y", "r") if c in grains.columns]
+    per_grain = grain_stress(grains.loc[known, columns], used) if known.any() else None
+    tensor = ["sxx", "sxy", "syx", "syy", "gamma", "tau", "angle"]
+    out = grains.drop(columns=[c for c in tensor + ["stress_valid"] if c in grains.columns])
+    if per_grain is None:
+        out = out.assign(**{c: np.nan for c in tensor})
+        whole = pd.DataFrame()
+    else:
+        keys = [c for c in ("frame", "id") if c in grains.columns]
+        out = out.merge(per_grain[keys + tensor], on=keys, how="left")
+        whole = frame_stress(per_grain)
+    out["stress_valid"] = known
+    return out, whole
+
+
 def frame_stress(grain_table: pd.DataFrame, *, exclude_rattlers: bool = False) -> pd.DataFrame:
     """Whole-frame Σ = Σ_i Σ_i from a :func:`grain_stress` table, one row per frame.
 

@@ -37,6 +37,51 @@ With this convention both rows of a grain–grain contact carry the *same*
 ``f_n`` and ``f_t`` (reciprocity f_ji = −f_ij flips n̂_out and t̂ together).
 Optional contact columns: ``x, y`` (m) and ``x_px, y_px`` of the contact
 point, ``overlap`` (m), ``frame``, evidence and error columns added by stages.
+
+Stage contract
+--------------
+Which rows each stage consumes, and the status columns that say so. Every
+stage keeps the rows it does not use (nothing is silently dropped) and says
+why in a column.
+
+=================  =========================  ==========================================
+stage              consumes                   adds
+=================  =========================  ==========================================
+detect             the particle image         grain rows; ``edge`` (bool: cut by the
+                                              image border or a wall), ``size_class``
+contacts           every grain row            candidate contact rows, both directions;
+                                              ``valid`` (bool: a contact, by its G² and
+                                              gap evidence), ``g2_i``, ``g2_j``, ``gap_px``
+solve              grains; contact rows with  grain ``solved``, ``flag``; contact
+                   ``valid`` True (the rest   ``f_n``, ``f_t`` (NaN when unknown),
+                   are returned unfitted,     ``solved``, ``flag``, errors
+                   ``solved`` False)
+stress             grains with                grain ``sxx … angle`` (NaN when not
+                   ``stress_valid``; their    measured) and ``stress_valid``; the
+                   valid, solved contacts     frame's Σ over those grains
+correlation        grains with                S(q), cuts, K(γ)
+                   ``stress_valid`` (all of
+                   them when absent)
+=================  =========================  ==========================================
+
+Status columns:
+
+- contact ``valid``: the candidate is a contact (evidence above the image's own
+  noise and a touching gap). ``valid`` False rows are rejected candidates, kept
+  for QC; they are not contacts and never count (not in ``n_contacts`` of the
+  summary, not in a grain's stress).
+- contact ``solved``: the row has a force (finite ``f_n``, ``f_t``) that the
+  solver trusts; ``flag`` says why not otherwise.
+- grain ``solved``: the grain's own fit reproduces its image (forces fitted);
+  grain ``flag``: "" or comma-separated reasons — unsolvable (``no_contacts``,
+  ``one_contact``, ``edge``, ``saturated``, ``too_few_pixels``), untrusted
+  (``poor_fit``), or solved with a caution (``not_converged``,
+  ``ill_conditioned``).
+- grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain
+  is solved (from its own fit or its neighbour's, after reconciliation) and
+  the grain is not ``edge``. A grain without valid contacts is a rattler:
+  Σ_i = 0, measured. :func:`photoforce.stress.stress_inputs` is the one
+  function that applies this rule.
 """
 
 from __future__ import annotations

@@ -97,12 +97,17 @@ def test_grains_contacts_and_forces_match_the_truth(reduced):
 
 def test_rerun_resumes_without_redoing_frames(biax, reduced):
     folder, _ = biax
-    out, _, _ = reduced
+    out, first, _ = reduced
     store = out / "frames" / "run_1.h5"
     before = store.stat().st_mtime_ns
     again = run_folder(folder, out, SCENE)
     assert store.stat().st_mtime_ns == before
-    assert list(again["message"][:2]) == ["done before", "done before"]
+    assert list(again["message"][:2]) == ["resumed: done before"] * 2
+    # a resumed frame keeps every number of its summary row, on disk too
+    numbers = ["n_grains", "n_contacts", "n_stress", "solved_share", "gamma", "tau", "seconds"]
+    on_disk = pd.read_csv(out / "summary.csv")
+    for table in (again, on_disk):
+        assert np.allclose(table[numbers][:2].to_numpy(float), first[numbers][:2].to_numpy(float))
     tracks = pd.read_csv(out / "tracks.csv")
     # The same packing in both frames: each track joins grains at the same place.
     where = []
