@@ -57,11 +57,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from photoforce.errors import InputError
+
 CHANNELS = ("red", "green", "blue")
 PRESETS = ("fast", "balanced", "accurate")
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A config value that is wrong or missing; the message names the file and key."""
 
 

@@ -37,7 +37,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from photoforce.config import Scene
-from photoforce.detect import as_float_image
+from photoforce.imaging import as_float_image, difference_noise, gradient_squared
 from photoforce.tables import WALL, check_grains
 
 TOLERANCE = 0.04  # contact gap tolerance beyond the touching gap, fraction of the smallest radius
@@ -49,14 +49,6 @@ K_SIGMA = 3.0  # threshold: G² of a gradient K_SIGMA times the noise σ (per px
 K_GAP = 4.0  # a contact's rim gap is at most the touching gap + K_GAP robust spreads
 GAP_SIGMA_FLOOR_PX = 0.02  # the spread is at least this (sub-pixel precision of a rim fit)
 _WALL_BETA = {"left": np.pi, "right": 0.0, "top": -np.pi / 2, "bottom": np.pi / 2}
-
-
-def gradient_squared(image: np.ndarray) -> np.ndarray:
-    """G² = (∂I/∂x)² + (∂I/∂y)² (1/px², I in full-scale fractions), central differences."""
-    image = as_float_image(image)
-    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
-    return gx * gx + gy * gy
 
 
 def background_noise(image: np.ndarray, x, y, r) -> float:
@@ -73,7 +65,7 @@ def background_noise(image: np.ndarray, x, y, r) -> float:
     diff = np.diff(image, axis=1)[free]
     if diff.size < 100:
         diff = np.diff(image, axis=1).ravel()
-    return float(1.4826 * np.median(np.abs(diff - np.median(diff))) / np.sqrt(2.0))
+    return difference_noise(diff)
 
 
 def nearest_gaps(a, b, gap, n, rank=NEIGHBOUR_RANK) -> np.ndarray:

@@ -37,6 +37,8 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from photoforce.config import Scene
+from photoforce.errors import InputError
+from photoforce.imaging import as_float_image, difference_noise
 
 log = logging.getLogger(__name__)
 
@@ -46,16 +48,6 @@ MIN_VOTES = 0.25  # vote-map peak, in units of one vote per pixel of a full rim
 MAX_RESIDUAL = 0.04  # RMS rim residual, fraction of the smallest radius
 MAX_OVERLAP = 0.3  # two disks may not overlap by more than this fraction of it
 SMOOTH_PX = 1.0  # Gaussian smoothing before gradients (px)
-
-
-def as_float_image(image: np.ndarray) -> np.ndarray:
-    """An image as float32 in [0, 1] (integer images divided by their full scale)."""
-    image = np.asarray(image)
-    if image.ndim != 2:
-        raise ValueError(f"expected a single-channel image, got shape {image.shape}")
-    if np.issubdtype(image.dtype, np.integer):
-        return (image / float(np.iinfo(image.dtype).max)).astype(np.float32)
-    return image.astype(np.float32)
 
 
 def image_levels(image: np.ndarray) -> tuple[float, float, float]:
@@ -74,9 +66,7 @@ def image_levels(image: np.ndarray) -> tuple[float, float, float]:
     bright = u8 > split
     background = float(np.median(sub[~bright])) if (~bright).any() else 0.0
     disk = float(np.median(sub[bright])) if bright.any() else 1.0
-    diff = np.diff(image[::step], axis=1).ravel()
-    noise = float(1.4826 * np.median(np.abs(diff - np.median(diff))) / np.sqrt(2.0))
-    return background, disk, noise
+    return background, disk, difference_noise(np.diff(image[::step], axis=1))
 
 
 def _vote_candidates(gx, gy, radii, edge_threshold, shape):
@@ -370,12 +360,13 @@ def detect_frame(particle_image: np.ndarray, scene: Scene) -> tuple[pd.DataFrame
     The one detection entry point: disks first (their outermost rims bound the bands
     searched for walls), then the walls (only when the scene has walls), then the
     ``edge`` flags against the border and the walls. Returns ``(grains, walls)``;
-    ``walls`` is {} for a scene without walls. Raises ``ValueError`` naming the scene
-    when no disk of the scene's size classes is found.
+    ``walls`` is {} for a scene without walls. Raises
+    :class:`~photoforce.errors.InputError` naming the scene when no disk of the
+    scene's size classes is found.
     """
     grains = detect_disks(particle_image, scene)
     if len(grains) == 0:
-        raise ValueError(f"no disks of radius {', '.join(f'{r:g}' for r in scene.radii_px)} px "
+        raise InputError(f"no disks of radius {', '.join(f'{r:g}' for r in scene.radii_px)} px "
                          f"found (scene {scene.source})")
     walls = detect_walls(particle_image, scene, grains=grains) if scene.walls else {}
     if walls:

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from photoforce.config import CHANNELS
+from photoforce.errors import InputError
 
 
 @contextmanager
@@ -101,7 +102,7 @@ _SIGNATURES = {
 }
 
 
-class FrameError(ValueError):
+class FrameError(InputError):
     """A frame that cannot be read; the message is one line naming the file and the problem."""
 
 

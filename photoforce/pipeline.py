@@ -27,6 +27,7 @@ import pandas as pd
 from photoforce import correlation, io, stress, theory, track
 from photoforce.api import reduce_frame, summary_row
 from photoforce.config import Scene
+from photoforce.errors import InputError
 from photoforce.executor import Executor, SerialExecutor
 from photoforce.progress import RunProgress
 from photoforce.store import read_store, write_store
@@ -92,6 +93,11 @@ def _resumed_row(out_dir: Path, name: str, scene: Scene) -> dict | None:
     return {**row, "message": "resumed: done before"}
 
 
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def run_folder(
     folder: str | Path,
     out_dir: str | Path,
@@ -100,12 +106,17 @@ def run_folder(
     executor: Executor | None = None,
     resume: bool = True,
     progress: RunProgress | None = None,
+    strict: bool = False,
 ) -> pd.DataFrame:
     """Reduce every frame of ``folder`` into ``out_dir``; returns the summary table.
 
     ``progress``: where to show progress (:class:`photoforce.progress.RunProgress`);
     None shows nothing. Every frame has its full row in the summary, whether it was
-    reduced now or resumed from an earlier run with the same scene.
+    reduced now or resumed from an earlier run with the same scene. A frame whose
+    input is bad (:class:`~photoforce.errors.InputError`, an OS error) gets status
+    ``error`` and its one-line message, and the others go on; any other exception
+    is a bug: logged with its traceback and recorded as an internal error, or
+    raised with ``strict`` (tests run strict, so bugs surface as bugs).
     """
     folder, out_dir = Path(folder), Path(out_dir)
     executor = executor or SerialExecutor()
@@ -129,9 +140,16 @@ def run_folder(
                 log.info("%s: read %.2f s", ref.name, read_seconds)
                 row = process_frame(frame, scene, out_dir, executor, read_seconds=read_seconds,
                                     progress=progress.grains(ref.name) if progress else None)
-            except (ValueError, OSError) as exc:
+            except (InputError, OSError) as exc:
                 log.warning("%s: %s", ref.name, exc)
-                row = {"frame": ref.name, "status": "error", "message": str(exc)}
+                row = {"frame": ref.name, "status": "error", "message": _one_line(exc)}
+            except Exception as exc:  # a bug: recorded so that the batch goes on
+                if strict:
+                    raise
+                log.exception("%s: internal error", ref.name)
+                row = {"frame": ref.name, "status": "error",
+                       "message": f"{ref.paths[0]}: internal error (a bug, please report it): "
+                                  f"{type(exc).__name__}: {_one_line(exc)}"}
         rows.append(row)
         if progress:
             progress.frame_done(row)

@@ -20,11 +20,6 @@ import pandas as pd
 
 from .tables import WALL, TableError, check_contacts, check_grains, force_vectors
 
-GRAIN_STRESS_COLUMNS = (
-    "id", "x", "y", "r", "sxx", "sxy", "syx", "syy", "gamma", "tau", "s1", "s2", "angle",
-    "n_contacts",
-)
-
 
 def frames(grains: pd.DataFrame, contacts: pd.DataFrame) -> Iterator[tuple]:
     """Yield ``(frame, grains, contacts)`` per frame (frame ``None`` without a frame column)."""

@@ -89,13 +89,15 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from photoforce.errors import InputError
+
 WALL = -1
 WALL_NAMES = ("left", "right", "top", "bottom")
 GRAIN_COLUMNS = ("id", "x", "y", "r")
 CONTACT_COLUMNS = ("contact_id", "i", "j", "wall", "beta", "f_n", "f_t")
 
 
-class TableError(ValueError):
+class TableError(InputError):
     """A grain or contact table that breaks the schema; the message names the source."""
 
 
@@ -161,21 +163,6 @@ def check_contacts(
     if odd:
         raise TableError(f"{source}: wall contact(s) with unknown wall name(s) {odd}")
     return contacts
-
-
-def empty_contacts() -> pd.DataFrame:
-    """A contact table with the schema's columns and no rows."""
-    return pd.DataFrame(
-        {
-            "contact_id": pd.Series(dtype=int),
-            "i": pd.Series(dtype=int),
-            "j": pd.Series(dtype=int),
-            "wall": pd.Series(dtype=str),
-            "beta": pd.Series(dtype=float),
-            "f_n": pd.Series(dtype=float),
-            "f_t": pd.Series(dtype=float),
-        }
-    )
 
 
 def force_vectors(contacts: pd.DataFrame) -> np.ndarray:

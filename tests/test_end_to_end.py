@@ -25,7 +25,8 @@ FRAMES = ("biax_0001", "biax_0002", "biax_0003")
 def sample_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sample_out")
     with make_executor("processes:2") as executor:
-        summary = run_folder(SAMPLE, out, load_scene(SAMPLE / "scene.toml"), executor=executor)
+        summary = run_folder(SAMPLE, out, load_scene(SAMPLE / "scene.toml"), executor=executor,
+                             strict=True)
     return out, summary.set_index("frame")
 
 

@@ -123,9 +123,12 @@ def test_reference_points(shared_data):
         want = ref[["sigma_xx_Pa", "sigma_yy_Pa", "sigma_xy_Pa"]].to_numpy()
         scale = np.abs(want).max()
         np.testing.assert_allclose(s, want, rtol=1e-9, atol=1e-9 * scale, err_msg=case)
+        # N = t Δσ / f_σ from the stress array, as DESIGN.md §3 writes it
+        from_stress = thickness * pe.principal_stress_difference(s) / fringe_value
+        top = ref["fringe_order"].abs().max()
+        np.testing.assert_allclose(from_stress, ref["fringe_order"], atol=1e-9 * top, err_msg=case)
         order = pe.fringe_order(ref["x_m"], ref["y_m"], *args, fringe_value)
         # The CSV prints 10 significant digits (inputs too): compare at 1e-9 of the case's scale.
-        top = ref["fringe_order"].abs().max()
         np.testing.assert_allclose(
             order, ref["fringe_order"], rtol=1e-9, atol=1e-9 * top, err_msg=case
         )

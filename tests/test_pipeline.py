@@ -43,7 +43,7 @@ def biax(tmp_path_factory):
 def reduced(biax, tmp_path_factory):
     folder, truth = biax
     out = tmp_path_factory.mktemp("out")
-    summary = run_folder(folder, out, SCENE)
+    summary = run_folder(folder, out, SCENE, strict=True)
     return out, summary, truth
 
 
@@ -100,7 +100,7 @@ def test_rerun_resumes_without_redoing_frames(biax, reduced):
     out, first, _ = reduced
     store = out / "frames" / "run_1.h5"
     before = store.stat().st_mtime_ns
-    again = run_folder(folder, out, SCENE)
+    again = run_folder(folder, out, SCENE, strict=True)
     assert store.stat().st_mtime_ns == before
     assert list(again["message"][:2]) == ["resumed: done before"] * 2
     # a resumed frame keeps every number of its summary row, on disk too
@@ -134,3 +134,23 @@ def test_correlate_a_run_writes_sk_and_numbers(reduced, tmp_path):
     assert {"qD", "s", "sk"} <= set(radial.columns) and np.isfinite(radial["sk"]).all()
     cuts = pd.read_csv(tmp_path / "cuts.csv")
     assert set(cuts["cut"]) == {"qx=0", "qy=0"}
+
+
+def test_a_bug_in_one_frame_is_recorded_and_raised_only_when_strict(biax, tmp_path, monkeypatch):
+    import photoforce.pipeline as pipeline
+
+    folder, _ = biax
+    calls = []
+
+    def broken(frame, scene, **kwargs):
+        calls.append(frame.name)
+        raise KeyError("deliberate")
+
+    monkeypatch.setattr(pipeline, "reduce_frame", broken)
+    summary = run_folder(folder, tmp_path / "out", SCENE).set_index("frame")
+    assert calls == ["run_1", "run_2"]  # the batch went on after the first failure
+    message = summary.loc["run_1", "message"]
+    assert "run_1.png" in message and "internal error" in message and "KeyError" in message
+    assert "truncated" in summary.loc["run_3", "message"]  # input errors stay what they are
+    with pytest.raises(KeyError, match="deliberate"):
+        run_folder(folder, tmp_path / "strict", SCENE, strict=True)
