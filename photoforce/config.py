@@ -52,6 +52,8 @@ Example (every key; those with a default may be left out)::
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +62,8 @@ from typing import Any
 from photoforce.errors import InputError
 
 CHANNELS = ("red", "green", "blue")
+MAX_FRICTION = 10.0  # μ above this is no friction coefficient of a granular material
+MAX_RADIUS_PX = 1.0e5  # px: a disk larger than any camera's image side
 PRESETS = ("fast", "balanced", "accurate")
 
 
@@ -107,6 +111,17 @@ class TableReader:
         if bool not in kinds and isinstance(value, bool) or not isinstance(value, kinds):
             names = " or ".join(k.__name__ for k in kinds)
             raise self.fail(key, f"must be {names}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise self.fail(key, f"must be a finite number, got {value!r}")
+        if isinstance(value, str) and any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+            raise self.fail(key, f"must not contain control characters (newline, tab…), "
+                                 f"got {value!r}")
+        return value
+
+    def at_most(self, key: str, value: float, limit: float, why: str) -> float:
+        """``value`` of ``key`` if ≤ ``limit``, else a ConfigError saying ``why``."""
+        if value > limit:
+            raise self.fail(key, f"must be <= {limit:g} ({why}), got {value!r}")
         return value
 
     def positive(self, key: str, default: Any = dataclasses.MISSING) -> float:
@@ -156,6 +171,7 @@ class Scene:
     polarized_pattern: str = "*_pol.*"
     unpolarized_pattern: str = "*_unpol.*"
     blur_px: float = 0.0
+    same_size: bool = False
     wall_positions_px: dict[str, float] = field(default_factory=dict)
     preset: str = "balanced"
     radius_fit_px: float = 1.0
@@ -182,7 +198,8 @@ class Scene:
                 "shear": self.shear,
             },
             "material": {"fringe_value": self.fringe_value, "thickness": self.thickness},
-            "images": {"layout": self.layout, "blur_px": self.blur_px},
+            "images": {"layout": self.layout, "blur_px": self.blur_px,
+                       "same_size": self.same_size},
             "size_classes": [{"name": c.name, "radius_px": c.radius_px} for c in self.size_classes],
             "solve": {"preset": self.preset, "radius_fit_px": self.radius_fit_px},
         }
@@ -239,6 +256,9 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     blur = im.get("blur_px", float, 0.0)
     if blur < 0:
         raise im.fail("blur_px", f"must be >= 0, got {blur!r}")
+    if friction > MAX_FRICTION:
+        raise s.fail("friction", f"must be <= {MAX_FRICTION:g} (a friction coefficient), "
+                                 f"got {friction!r}")
     periodic = s.get("periodic", bool, False)
     walls = s.get("walls", bool, not periodic)
     if periodic and walls:
@@ -255,6 +275,14 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     names = [c.name for c in classes]
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: size_classes names must be unique, got {names}")
+    for k, c in enumerate(classes):
+        if c.radius_px > MAX_RADIUS_PX:
+            raise ConfigError(f"{source}: size_classes[{k}].radius_px must be <= "
+                              f"{MAX_RADIUS_PX:g} px (an image side), got {c.radius_px!r}")
+    smallest = min(c.radius_px for c in classes)
+    im.at_most("blur_px", blur, 0.5 * smallest, "half the smallest radius: a blur wider "
+               "than that leaves no fringes to fit")
+    so.at_most("radius_fit_px", radius_fit, 0.25 * smallest, "a quarter of the smallest radius")
 
     wall_positions: dict[str, float] = {}
     if "walls" in doc:
@@ -282,6 +310,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         polarized_pattern=im.get("polarized_pattern", str, "*_pol.*"),
         unpolarized_pattern=im.get("unpolarized_pattern", str, "*_unpol.*"),
         blur_px=blur,
+        same_size=im.get("same_size", bool, False),
         size_classes=tuple(classes),
         wall_positions_px=wall_positions,
         preset=so.choice("preset", PRESETS, "balanced"),
@@ -304,7 +333,8 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, int | float):
         return repr(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        # JSON's escapes are TOML's basic-string escapes; TOML also forbids a raw DEL
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} to TOML")

@@ -9,3 +9,11 @@ frame's one-line error and goes on; the CLI prints it and exits 2.
 
 class InputError(ValueError):
     """A problem with the user's input or data; the message is one line naming its source."""
+
+
+class OutputError(InputError):
+    """An output that cannot be written (disk full, read-only folder); names the file."""
+
+
+class WorkerError(InputError):
+    """A worker process died (killed, out of memory) while reducing a frame."""

@@ -13,8 +13,13 @@ build one from a name such as ``"serial"``, ``"processes"``, ``"processes:4"`` o
 from __future__ import annotations
 
 import os
+import signal
+import sys
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+from photoforce.errors import InputError, WorkerError
 
 
 def _reporting(results: Iterable, progress: Callable[[int], None] | None) -> Iterable:
@@ -53,19 +58,45 @@ class SerialExecutor(Executor):
         return list(_reporting(map(fn, items), progress))
 
 
+def available_cpus() -> int:
+    """CPUs this process may use (its affinity mask on Linux; all CPUs elsewhere)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _die_with_parent() -> None:
+    """Worker initializer: on Linux, ask the kernel to end this worker when its parent dies.
+
+    Without it a killed run leaves its workers behind, still holding memory.
+    """
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+DASK_CONNECT_TIMEOUT_S = 10.0  # s: a scheduler that does not answer by then is not there
+PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h): signal sent when the parent dies
+
+
 class ProcessExecutor(Executor):
     """A pool of local worker processes (``concurrent.futures``); pool started on first use.
 
-    ``workers``: number of processes (default: the CPUs this process may use);
-    ``chunksize``: items sent to a worker at a time (default: about 4 chunks per worker).
+    ``workers``: number of processes (default: the CPUs this process may use; at
+    least 1); ``chunksize``: items sent to a worker at a time (default: about 4
+    chunks per worker). Workers end with the parent process (Linux). A worker that
+    dies (killed, out of memory) is a :class:`~photoforce.errors.WorkerError`; the
+    pool is restarted on the next call.
     """
 
     name = "processes"
 
     def __init__(self, workers: int | None = None, chunksize: int | None = None):
-        self.workers = int(workers or len(os.sched_getaffinity(0)))
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers!r}")
+        if workers is not None and int(workers) < 1:
+            raise InputError(f"processes:N needs N >= 1 worker, got {workers!r}")
+        self.workers = int(workers) if workers is not None else available_cpus()
         self.chunksize = chunksize
         self._pool: ProcessPoolExecutor | None = None
 
@@ -74,9 +105,16 @@ class ProcessExecutor(Executor):
         if not items:
             return []
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             initializer=_die_with_parent)
         chunk = self.chunksize or max(1, len(items) // (4 * self.workers))
-        return list(_reporting(self._pool.map(fn, items, chunksize=chunk), progress))
+        try:
+            return list(_reporting(self._pool.map(fn, items, chunksize=chunk), progress))
+        except BrokenProcessPool:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+            raise WorkerError("a worker process died (killed, or out of memory); "
+                              "the pool is restarted for the next frame") from None
 
     def close(self):
         if self._pool is not None:
@@ -87,7 +125,9 @@ class ProcessExecutor(Executor):
 class DaskExecutor(Executor):
     """A dask.distributed cluster: ``client`` (a ``distributed.Client``) or its ``address``.
 
-    Needs the optional ``distributed`` extra (``pip install photoforce[distributed]``).
+    Needs the optional ``distributed`` extra (``pip install photoforce[distributed]``);
+    without it, or with a scheduler that does not answer within
+    ``DASK_CONNECT_TIMEOUT_S``, a one-line :class:`~photoforce.errors.InputError`.
     """
 
     name = "dask"
@@ -95,12 +135,18 @@ class DaskExecutor(Executor):
     def __init__(self, client=None, address: str | None = None):
         try:
             from distributed import Client
-        except ImportError as exc:
-            raise ImportError(
+        except ImportError:
+            raise InputError(
                 "the dask executor needs dask.distributed: pip install 'photoforce[distributed]'"
-            ) from exc
+            ) from None
         self._own = client is None
-        self.client = client if client is not None else Client(address)
+        if client is None:
+            try:
+                client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError) as exc:
+                raise InputError(f"dask scheduler {address}: cannot connect within "
+                                 f"{DASK_CONNECT_TIMEOUT_S:g} s ({exc})") from None
+        self.client = client
 
     def map(self, fn, items, progress=None):
         items = list(items)
@@ -123,10 +169,12 @@ def make_executor(spec: str | Executor | None = None) -> Executor:
         return SerialExecutor()
     if spec == "processes" or spec.startswith("processes:"):
         _, _, n = spec.partition(":")
+        if n and not n.isdigit():
+            raise InputError(f"executor {spec!r}: N in processes:N must be a whole number")
         return ProcessExecutor(int(n) if n else None)
     if spec == "dask" or spec.startswith("dask://"):
         address = spec[len("dask://"):] or None
         return DaskExecutor(address=address)
-    raise ValueError(
+    raise InputError(
         f"unknown executor {spec!r}: use 'serial', 'processes[:N]' or 'dask[://address]'"
     )

@@ -11,6 +11,7 @@ import json
 import os
 import re
 import tempfile
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,26 +22,43 @@ import numpy as np
 import pandas as pd
 
 from photoforce.config import CHANNELS
-from photoforce.errors import InputError
+from photoforce.errors import InputError, OutputError
+
+
+def display(text) -> str:
+    """A path or name as printable text: bytes that are not UTF-8 shown as ``\\xNN``.
+
+    File names on POSIX are bytes; Python decodes the non-UTF-8 ones to lone
+    surrogates, which no UTF-8 file or terminal accepts.
+    """
+    return str(text).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends.
 
-    If the block raises, the temporary file is removed and ``path`` is untouched. The
-    file gets the usual permissions (0666 less the umask), not mkstemp's 0600.
+    If the block raises, the temporary file is removed and ``path`` is untouched; an
+    OS error (disk full, read-only folder) becomes a one-line
+    :class:`~photoforce.errors.OutputError` naming ``path``. The file gets the usual
+    permissions (0666 less the umask), not mkstemp's 0600.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+        os.close(fd)
+    except OSError as exc:
+        raise OutputError(f"{display(path)}: cannot write ({exc.strerror or exc})") from None
     try:
         yield Path(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"{display(path)}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -54,7 +72,8 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
-    return atomic_write_bytes(path, text.encode("utf-8"))
+    """Write ``text`` as UTF-8 atomically (stray surrogates of odd file names escaped)."""
+    return atomic_write_bytes(path, text.encode("utf-8", "backslashreplace"))
 
 
 def write_json(path: str | Path, obj) -> Path:
@@ -81,12 +100,12 @@ def write_image(path: str | Path, image: np.ndarray) -> Path:
     """Write an 8/16-bit image, grey (H, W) or RGB (H, W, 3), in the format of the suffix."""
     path = Path(path)
     if image.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"{path}: image must be uint8 or uint16, got {image.dtype}")
+        raise ValueError(f"{display(path)}: image must be uint8 or uint16, got {image.dtype}")
     if image.ndim == 3:
         image = image[..., ::-1]  # OpenCV writes BGR
     ok, buffer = cv2.imencode(path.suffix, np.ascontiguousarray(image))
     if not ok:
-        raise ValueError(f"{path}: OpenCV cannot encode an image of this kind")
+        raise ValueError(f"{display(path)}: OpenCV cannot encode an image of this kind")
     return atomic_write_bytes(path, buffer.tobytes())
 
 
@@ -111,12 +130,14 @@ class FrameRef:
     """One frame of a folder: its name and image paths (fringe/particle; one path for rgb).
 
     In the pair layout ``fringe_path`` or ``particle_path`` is None where the partner
-    image is missing; :func:`read_frame` then raises a :class:`FrameError`.
+    image is missing; :func:`read_frame` then raises a :class:`FrameError`, as it
+    does with ``problem`` when the folder itself makes the frame ambiguous.
     """
 
     name: str
     fringe_path: Path | None
     particle_path: Path | None
+    problem: str | None = None  # why the frame cannot be read (a one-line FrameError)
 
     @property
     def paths(self) -> tuple[Path, ...]:
@@ -177,24 +198,41 @@ def _pair_key(path: Path, regex: re.Pattern, on_stem: bool) -> str | None:
     return None if match is None else "*".join(match.groups())
 
 
+def _pair_ref(key: str, roles: dict[str, list[Path]]) -> FrameRef:
+    """The FrameRef of one pair key; more than one file for a role makes it ambiguous."""
+    fringe, particle = roles.get("fringe", [None]), roles.get("particle", [None])
+    problem = None
+    for role, paths in (("polarized", fringe), ("unpolarized", particle)):
+        if len(paths) > 1:
+            names = " and ".join(display(p) for p in sorted(paths))
+            problem = f"{names}: {len(paths)} {role} images for frame {key!r}; keep one"
+    return FrameRef(key, sorted(fringe, key=str)[0], sorted(particle, key=str)[0], problem)
+
+
 def list_frames(folder: str | Path, scene) -> list[FrameRef]:
     """The frames of an image folder in acquisition order (natural sort of the names).
 
-    rgb layout: every file with an image suffix or an image signature is one frame.
+    rgb layout: every file with an image suffix or an image signature is one frame,
+    named by its stem (by its full name where two files share a stem).
     pair layout: files matching ``scene.polarized_pattern`` (fringes) and
     ``scene.unpolarized_pattern`` (disks) are paired by what the wildcards matched
     (the file suffix may differ); an unpaired file gives a FrameRef with a None
-    partner. Hidden files are skipped. An absent or empty folder is a FrameError.
+    partner, two candidates for one role a FrameRef whose ``problem`` names both.
+    Frame names are printable (:func:`display`). Hidden files are skipped. An absent
+    or empty folder is a FrameError.
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise FrameError(f"{folder}: image folder not found")
+        raise FrameError(f"{display(folder)}: image folder not found")
     files = [p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
     if scene.layout == "rgb":
         images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES or sniff_format(p)]
-        refs = [FrameRef(p.stem, p, p) for p in images]
+        stems = Counter(display(p.stem) for p in images)
+        # two files with one stem (x.png, x.tif) are two frames, named by their full names
+        refs = [FrameRef(display(p.stem if stems[display(p.stem)] == 1 else p.name), p, p)
+                for p in images]
     else:
-        found: dict[str, dict[str, Path]] = {}
+        found: dict[str, dict[str, list[Path]]] = {}
         for role, pattern in (("fringe", scene.polarized_pattern),
                               ("particle", scene.unpolarized_pattern)):
             on_stem = pattern != _stem_pattern(pattern)
@@ -202,22 +240,25 @@ def list_frames(folder: str | Path, scene) -> list[FrameRef]:
             for p in files:
                 key = _pair_key(p, regex, on_stem)
                 if key is not None:
-                    found.setdefault(key, {})[role] = p
-        refs = [FrameRef(key, roles.get("fringe"), roles.get("particle"))
-                for key, roles in found.items()]
+                    found.setdefault(display(key), {}).setdefault(role, []).append(p)
+        refs = [_pair_ref(key, roles) for key, roles in found.items()]
     if not refs:
         what = ("image files" if scene.layout == "rgb" else
                 f"files matching {scene.polarized_pattern!r} or {scene.unpolarized_pattern!r}")
-        raise FrameError(f"{folder}: no frames (no {what})")
+        raise FrameError(f"{display(folder)}: no frames (no {what})")
     return sorted(refs, key=lambda r: natural_key(r.name))
 
 
 def _complete(data: bytes, fmt: str) -> bool:
-    """Whether a PNG/JPEG byte string ends as a whole file does (IEND chunk / EOI marker)."""
-    if fmt == "PNG":
-        return b"IEND" in data[-12:]
-    if fmt == "JPEG":
-        return data.rstrip(b"\x00").endswith(b"\xff\xd9")
+    """Whether a PNG/JPEG byte string holds a whole image (IEND chunk / EOI after the scans).
+
+    Bytes after the end (a camera's trailer, padding) are allowed.
+    """
+    if fmt == "PNG":  # an IEND chunk: zero length, its type, then 4 CRC bytes
+        end = data.rfind(b"IEND")
+        return end >= 12 and data[end - 4:end] == b"\0\0\0\0" and len(data) >= end + 8
+    if fmt == "JPEG":  # the end-of-image marker after the last scan (bytes may trail it)
+        return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
     return True  # TIFF: the decoder itself fails on missing strips
 
 
@@ -226,20 +267,21 @@ def read_image(path: Path) -> np.ndarray:
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise FrameError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        raise FrameError(f"{display(path)}: cannot read ({exc.strerror or exc})") from None
     fmt = next((f for sig, f in _SIGNATURES.items() if data.startswith(sig)), None)
     if fmt is None:
-        raise FrameError(f"{path}: not a PNG, TIFF or JPEG image (unknown content)")
+        raise FrameError(f"{display(path)}: not a PNG, TIFF or JPEG image (unknown content)")
     if not _complete(data, fmt):
-        raise FrameError(f"{path}: truncated {fmt} file")
+        raise FrameError(f"{display(path)}: truncated {fmt} file")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
-        raise FrameError(f"{path}: unreadable or truncated {fmt} file")
+        raise FrameError(f"{display(path)}: unreadable or truncated {fmt} file")
     if image.dtype not in (np.uint8, np.uint16):
-        raise FrameError(f"{path}: {image.dtype} pixels; only 8- and 16-bit images are read")
+        raise FrameError(f"{display(path)}: {image.dtype} pixels; only 8- and 16-bit images "
+                         "are read")
     if image.ndim == 3:
         if image.shape[2] not in (3, 4):
-            raise FrameError(f"{path}: {image.shape[2]} channels; expected 1, 3 or 4")
+            raise FrameError(f"{display(path)}: {image.shape[2]} channels; expected 1, 3 or 4")
         image = image[..., 2::-1]  # BGR(A) → RGB, alpha dropped
     return image
 
@@ -248,7 +290,7 @@ def _grey(image: np.ndarray, path: Path) -> np.ndarray:
     """A single-channel image; an RGB image is accepted only if its channels are equal."""
     if image.ndim == 3:
         if not ((image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all()):
-            raise FrameError(f"{path}: colour image with 3 channels; the pair layout "
+            raise FrameError(f"{display(path)}: colour image with 3 channels; the pair layout "
                              "needs single-channel images")
         image = image[..., 0]
     return image
@@ -261,11 +303,14 @@ def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) ->
     ``scene.particle_channel``; pair: the polarized and unpolarized images.
     Any problem is a one-line :class:`FrameError` naming the file.
     """
+    if ref.problem:
+        raise FrameError(ref.problem)
     if scene.layout == "rgb":
         path = ref.fringe_path or ref.particle_path
         image = read_image(path)
         if image.ndim != 3:
-            raise FrameError(f"{path}: single-channel image; the rgb layout needs 3 channels")
+            raise FrameError(f"{display(path)}: single-channel image; the rgb layout needs "
+                             "3 channels")
         fringe = image[..., CHANNELS.index(scene.fringe_channel)]
         particle = image[..., CHANNELS.index(scene.particle_channel)]
     else:
@@ -274,19 +319,20 @@ def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) ->
                                      scene.unpolarized_pattern)):
             if have is None:
                 other = ref.fringe_path or ref.particle_path
-                raise FrameError(f"{other}: missing partner: no {role} image "
+                raise FrameError(f"{display(other)}: missing partner: no {role} image "
                                  f"(pattern {pattern!r}) for frame {ref.name!r}")
         fringe = _grey(read_image(ref.fringe_path), ref.fringe_path)
         particle = _grey(read_image(ref.particle_path), ref.particle_path)
         if particle.shape != fringe.shape:
-            raise FrameError(f"{ref.particle_path}: size {particle.shape[1]}x{particle.shape[0]}"
-                             f" differs from its partner's {fringe.shape[1]}x{fringe.shape[0]}")
+            raise FrameError(f"{display(ref.particle_path)}: size "
+                             f"{particle.shape[1]}x{particle.shape[0]} differs from its "
+                             f"partner's {fringe.shape[1]}x{fringe.shape[0]}")
         if particle.dtype != fringe.dtype:
-            raise FrameError(f"{ref.particle_path}: bit depth differs from its partner's")
+            raise FrameError(f"{display(ref.particle_path)}: bit depth differs from its partner's")
     path = ref.paths[0]
     if shape is not None and tuple(fringe.shape) != tuple(shape):
-        raise FrameError(f"{path}: size {fringe.shape[1]}x{fringe.shape[0]} differs from "
-                         f"the first frame's {shape[1]}x{shape[0]}")
+        raise FrameError(f"{display(path)}: size {fringe.shape[1]}x{fringe.shape[0]} differs from "
+                         f"the folder's {shape[1]}x{shape[0]} (scene images.same_size)")
     full = float(np.iinfo(fringe.dtype).max)
     return Frame(
         name=ref.name,
@@ -327,15 +373,29 @@ def frame_from_arrays(name: str, fringe: np.ndarray, particle: np.ndarray) -> Fr
 def iter_frames(folder: str | Path, scene):
     """Yield ``(ref, Frame or FrameError)`` for each frame of a folder, in order.
 
-    A frame that cannot be read yields its error and the others go on; every frame
-    must have the size of the first frame that was read.
+    A frame that cannot be read yields its error and the others go on. Every frame
+    is taken at its own size, unless ``scene.same_size`` (a time series, where a
+    size change means a mislabelled file): then a frame whose size differs from the
+    folder's most common size is an error (a stray small image sorting first does
+    not make every other frame fail). That check reads the folder twice.
     """
-    shape = None
-    for ref in list_frames(folder, scene):
+    refs = list_frames(folder, scene)
+    shape = _common_shape(refs, scene) if scene.same_size else None
+    for ref in refs:
         try:
             frame = read_frame(ref, scene, shape=shape)
         except FrameError as exc:
             yield ref, exc
             continue
-        shape = shape or frame.shape
         yield ref, frame
+
+
+def _common_shape(refs: list[FrameRef], scene) -> tuple[int, int] | None:
+    """The most common (rows, cols) of the readable frames (the first such on a tie)."""
+    shapes = []
+    for ref in refs:
+        try:
+            shapes.append(read_frame(ref, scene).shape)
+        except FrameError:
+            continue
+    return Counter(shapes).most_common(1)[0][0] if shapes else None

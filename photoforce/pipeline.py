@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from photoforce import correlation, io, stress, theory, track
+from photoforce import correlation, io, outdir, stress, theory, track
 from photoforce.api import reduce_frame, summary_row
 from photoforce.config import Scene
 from photoforce.errors import InputError
@@ -119,10 +119,18 @@ def run_folder(
     raised with ``strict`` (tests run strict, so bugs surface as bugs).
     """
     folder, out_dir = Path(folder), Path(out_dir)
-    executor = executor or SerialExecutor()
+    outdir.check_out_dir(folder, out_dir)
+    with outdir.RunLock(out_dir):
+        return _run_locked(folder, out_dir, scene, executor or SerialExecutor(), resume,
+                           progress, strict)
+
+
+def _run_locked(folder, out_dir, scene, executor, resume, progress, strict) -> pd.DataFrame:
+    """:func:`run_folder` once the output folder is locked."""
     io.atomic_write_text(out_dir / "scene.toml", scene.to_toml())
+    frames = io.iter_frames(folder, scene)  # an empty or missing folder fails here, first
+    manifest = outdir.Manifest(out_dir, folder)
     rows = []
-    frames = io.iter_frames(folder, scene)
     while True:
         start = time.perf_counter()
         try:
@@ -151,10 +159,12 @@ def run_folder(
                        "message": f"{ref.paths[0]}: internal error (a bug, please report it): "
                                   f"{type(exc).__name__}: {_one_line(exc)}"}
         rows.append(row)
+        manifest.frame(ref.name, row["status"])
         if progress:
             progress.frame_done(row)
     summary = pd.DataFrame(rows)
     good = summary.loc[summary["status"] == "ok", "frame"].tolist()
+    outdir.fence_stale(out_dir, good)
     if len(good) > 1:
         tables = [read_store(out_dir / "frames" / f"{name}.h5")[0]["grains"] for name in good]
         linked = track.link_frames(tables)
@@ -166,15 +176,29 @@ def run_folder(
             ignore_index=True,
         )
         io.write_csv(out_dir / "tracks.csv", tracks)
+    else:
+        (out_dir / "tracks.csv").unlink(missing_ok=True)  # an older run's tracks
     io.write_csv(out_dir / "summary.csv", summary)
+    manifest.complete()
     return summary
 
 
 def read_run(out_dir: str | Path) -> list[tuple[pd.DataFrame, pd.DataFrame]]:
-    """The (grains, contacts) of every frame a :func:`run_folder` output holds, in order."""
-    stores = sorted((Path(out_dir) / "frames").glob("*.h5"), key=lambda p: io.natural_key(p.name))
+    """The (grains, contacts) of the frames a :func:`run_folder` output marks ok, in order.
+
+    Only frames the latest run's manifest (``run.json``) marks ok are read: a frame
+    that failed in that run is not read from an older store. Outputs without a
+    manifest (older versions) give every store, in natural order.
+    """
+    out_dir = Path(out_dir)
+    names = outdir.ok_frames(out_dir)
+    if names is None:
+        stores = sorted((out_dir / "frames").glob("*.h5"), key=lambda p: io.natural_key(p.name))
+    else:
+        stores = [out_dir / "frames" / f"{name}.h5" for name in names]
     if not stores:
-        raise ValueError(f"{out_dir}: no frames/*.h5 stores (not a photoforce run output)")
+        raise InputError(f"{io.display(out_dir)}: no frames/*.h5 stores of ok frames "
+                         "(not a photoforce run output, or every frame failed)")
     tables = [read_store(p)[0] for p in stores]
     return [(t["grains"], t["contacts"]) for t in tables]
 

@@ -1,9 +1,13 @@
 """The executor interface: same results, same order, whichever runs them."""
 
 import math
+import os
+import signal
+import sys
 
 import pytest
 
+from photoforce.errors import InputError, WorkerError
 from photoforce.executor import (
     DaskExecutor,
     ProcessExecutor,
@@ -33,15 +37,19 @@ def test_make_executor_names():
     assert isinstance(pool, ProcessExecutor) and pool.workers == 3
     same = SerialExecutor()
     assert make_executor(same) is same
-    with pytest.raises(ValueError, match="unknown executor"):
+    with pytest.raises(InputError, match="unknown executor"):
         make_executor("threads")
+    with pytest.raises(InputError, match="N >= 1"):
+        make_executor("processes:0")  # not "all cores"
+    with pytest.raises(InputError, match="whole number"):
+        make_executor("processes:two")
 
 
 def test_dask_executor_needs_distributed_or_runs():
     try:
         import distributed  # noqa: F401
     except ImportError:
-        with pytest.raises(ImportError, match="photoforce\\[distributed\\]"):
+        with pytest.raises(InputError, match="photoforce\\[distributed\\]"):
             DaskExecutor()
         return
     from distributed import Client, LocalCluster
@@ -49,3 +57,30 @@ def test_dask_executor_needs_distributed_or_runs():
     with LocalCluster(n_workers=1, processes=False) as cluster, Client(cluster) as client:
         executor = DaskExecutor(client)
         assert executor.map(_work, [1.0, 2.0]) == [_work(1.0), _work(2.0)]
+
+
+def _die(x):
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x
+
+
+def test_a_killed_worker_is_one_error_and_the_pool_comes_back():
+    with ProcessExecutor(2, chunksize=1) as pool:
+        with pytest.raises(WorkerError, match="worker process died"):
+            pool.map(_die, range(6))
+        assert pool.map(_work, [1.0, 4.0]) == SerialExecutor().map(_work, [1.0, 4.0])
+
+
+def _parent_death_signal(_):
+    import ctypes
+
+    value = ctypes.c_int()
+    ctypes.CDLL(None).prctl(2, ctypes.byref(value))  # PR_GET_PDEATHSIG
+    return value.value
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux only")
+def test_workers_end_with_their_parent():
+    with ProcessExecutor(1) as pool:
+        assert pool.map(_parent_death_signal, [0]) == [signal.SIGTERM]

@@ -56,12 +56,13 @@ def test_pair_layout_and_errors_one_line_per_frame(tmp_path):
     write_image(tmp_path / "run_4_unpol.tif", np.zeros((30, 30), np.uint8))
     write_image(tmp_path / "run_5_pol.png", rgb_image(1))  # colour in a pair layout
     write_image(tmp_path / "run_5_unpol.png", grey)
-    results = dict((ref.name, out) for ref, out in iter_frames(tmp_path, PAIR))
+    results = dict((ref.name, out) for ref, out in iter_frames(tmp_path, PAIR.replace(
+        same_size=True)))
     assert list(results) == ["run_1", "run_2", "run_3", "run_4", "run_5"]
     ok = results["run_1"]
     assert np.allclose(ok.fringe, grey / 255) and np.allclose(ok.particle, (grey // 2) / 255)
-    problems = {"run_2": "missing partner", "run_3": "truncated", "run_4": "differs from the first",
-                "run_5": "single-channel"}
+    problems = {"run_2": "missing partner", "run_3": "truncated",
+                "run_4": "differs from the folder's", "run_5": "single-channel"}
     for name, words in problems.items():
         err = results[name]
         assert isinstance(err, FrameError), name
