@@ -54,6 +54,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,8 +80,19 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        raise ConfigError(f"{path}: not valid TOML ({' '.join(str(exc).split())})") from None
+
+
+def toml_key(key: str) -> str:
+    """A key as TOML writes it: bare when it can be, else quoted (one printable line)."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
 
 
 class TableReader:
@@ -93,6 +105,7 @@ class TableReader:
         self.used: set[str] = set()
 
     def _key(self, key: str) -> str:
+        key = toml_key(key)
         return f"{self.prefix}.{key}" if self.prefix else key
 
     def fail(self, key: str, problem: str) -> ConfigError:
@@ -231,7 +244,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     allowed = {"scene", "material", "images", "size_classes", "walls", "solve"}
     unknown = sorted(set(doc) - allowed)
     if unknown:
-        raise ConfigError(f"{source}: [{unknown[0]}] is not a known table")
+        raise ConfigError(f"{source}: [{toml_key(str(unknown[0]))}] is not a known table")
     if "scene" not in doc:
         raise ConfigError(f"{source}: [scene] is missing")
     s = TableReader(doc["scene"], "scene", source)

@@ -96,17 +96,26 @@ def write_csv(path: str | Path, table: pd.DataFrame) -> Path:
     return atomic_write_text(path, table.to_csv(index=False, float_format="%.10g"))
 
 
+def encode_image(image: np.ndarray, suffix: str) -> bytes:
+    """An 8/16-bit image, grey (H, W) or RGB (H, W, 3), encoded in the format of ``suffix``."""
+    if image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"image must be uint8 or uint16, got {image.dtype}")
+    if image.ndim == 3:
+        image = image[..., ::-1]  # OpenCV writes BGR
+    ok, buffer = cv2.imencode(suffix, np.ascontiguousarray(image))
+    if not ok:
+        raise ValueError(f"OpenCV cannot encode a {image.dtype} image as {suffix}")
+    return buffer.tobytes()
+
+
 def write_image(path: str | Path, image: np.ndarray) -> Path:
     """Write an 8/16-bit image, grey (H, W) or RGB (H, W, 3), in the format of the suffix."""
     path = Path(path)
-    if image.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"{display(path)}: image must be uint8 or uint16, got {image.dtype}")
-    if image.ndim == 3:
-        image = image[..., ::-1]  # OpenCV writes BGR
-    ok, buffer = cv2.imencode(path.suffix, np.ascontiguousarray(image))
-    if not ok:
-        raise ValueError(f"{display(path)}: OpenCV cannot encode an image of this kind")
-    return atomic_write_bytes(path, buffer.tobytes())
+    try:
+        data = encode_image(image, path.suffix)
+    except ValueError as exc:
+        raise ValueError(f"{display(path)}: {exc}") from None
+    return atomic_write_bytes(path, data)
 
 
 # --------------------------------------------------------------------------------------

@@ -116,6 +116,17 @@ class Manifest:
         atomic_write_text(self.path, json.dumps(self.doc, indent=2) + "\n")
 
 
+def remove_partials(out_dir: Path) -> int:
+    """Delete the temporary ``.*.part`` files that a killed run left; returns how many.
+
+    Called with the folder locked, so no other run is writing them.
+    """
+    partials = [p for p in out_dir.rglob(".*.part") if p.is_file()]
+    for path in partials:
+        path.unlink(missing_ok=True)
+    return len(partials)
+
+
 def fence_stale(out_dir: Path, ok: list[str]) -> list[str]:
     """Move frame files that the latest run did not produce ok into ``OUT/stale/<when>/``.
 

@@ -127,6 +127,7 @@ def run_folder(
 
 def _run_locked(folder, out_dir, scene, executor, resume, progress, strict) -> pd.DataFrame:
     """:func:`run_folder` once the output folder is locked."""
+    outdir.remove_partials(out_dir)
     io.atomic_write_text(out_dir / "scene.toml", scene.to_toml())
     frames = io.iter_frames(folder, scene)  # an empty or missing folder fails here, first
     manifest = outdir.Manifest(out_dir, folder)
