@@ -1,0 +1,124 @@
+"""Model-mismatch benchmark: force error on images the solver's model did not make.
+
+Frames are rendered by ``photoforce.mismatch`` (5×5 sub-pixel sampling, and one
+departure from the solver's camera and physics at a time: gamma, spectral
+bandwidth, extinction leak, illumination gradient, finite contact width,
+residual birefringence, a defocus PSF, JPEG), then solved with the scene's
+default model. With ``--geometry true`` (default) the solver gets the true
+disks and contacts, so the table measures the fit alone; ``--geometry detect``
+runs the whole frame (:func:`photoforce.reduce_frame`). Printed per effect:
+contacts above 0.1 of the median load that are solved (share), median and p95
+vector force error |Δf|/|f| over them, grains flagged, seconds. Run::
+
+    python pipelines/bench_mismatch.py [--grains 40] [--seeds 2] [--out out/bench_mismatch.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from photoforce import solve, truth
+from photoforce.api import reduce_frame
+from photoforce.camera import Camera
+from photoforce.config import Scene, SizeClass
+from photoforce.io import frame_from_arrays, write_json
+from photoforce.mismatch import Effects, render_mismatch
+from photoforce.packing import jammed_packing, packing_to_scene
+
+MPP, FS, MU, RADIUS = 1e-4, 200.0, 0.5, 30.0
+CASES = {
+    "none (5x5 sampling only)": Effects(),
+    "gamma 2.2": Effects(gamma=2.2),
+    "bandwidth 5 %": Effects(bandwidth=0.05),
+    "leak 3 %": Effects(leak=0.03),
+    "illumination ±10 %": Effects(illumination=0.2),
+    "contact width 4 px": Effects(contact_width=4.0),
+    "residual 0.2 fringe": Effects(residual=0.2),
+    "defocus PSF": Effects(psf="defocus"),
+    "JPEG q85": Effects(jpeg=85),
+    "all of them": Effects(gamma=2.2, bandwidth=0.05, leak=0.03, illumination=0.2,
+                           contact_width=4.0, residual=0.2, psf="defocus", jpeg=85),
+}
+SCENE = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=MU, blur_px=0.7, walls=True,
+              size_classes=(SizeClass("small", RADIUS), SizeClass("large", 1.4 * RADIUS)))
+
+
+def scenes(n_grains: int, seeds: int):
+    """Truth (grains, contacts, shape) per seed: walled frictional packings, 1.5 fringes mean."""
+    out = []
+    for seed in range(seeds):
+        packing = jammed_packing(n_grains, 1e-3, friction=MU, walls=True, seed=seed)
+        grains, contacts, info = packing_to_scene(packing, radius_px_small=RADIUS,
+                                                  meters_per_pixel=MPP, fringe_value=FS,
+                                                  mean_fringes=1.5)
+        out.append((grains, contacts, (info["height_px"], info["width_px"])))
+    return out
+
+
+def solve_case(frame, grains, contacts, geometry: str):
+    """(grains_out, contacts_out) of one rendered frame."""
+    if geometry == "detect":
+        image = frame_from_arrays("mismatch", frame.fringe, frame.particle)
+        result = reduce_frame(image, SCENE)
+        return result.grains, result.contacts
+    valid = contacts.assign(valid=True)
+    return solve.solve_frame(frame.fringe / 255.0, frame.grains, valid, SCENE,
+                             saturated=frame.fringe == 255)
+
+
+def run(n_grains: int, seeds: int, geometry: str) -> list[dict]:
+    cases = scenes(n_grains, seeds)
+    rows = []
+    for name, effects in CASES.items():
+        errors, solved, flagged, seconds, n_grains_total = [], [], 0, 0.0, 0
+        for seed, (grains, contacts, shape) in enumerate(cases):
+            frame = render_mismatch(grains, contacts, SCENE, shape, effects, Camera(), seed=seed)
+            start = time.perf_counter()
+            g_out, c_out = solve_case(frame, frame.grains, contacts, geometry)
+            seconds += time.perf_counter() - start
+            table = truth.compare_forces(g_out, c_out, frame.grains, contacts)
+            loaded = table[table["load"] > 0.1]
+            solved.append(loaded["solved"].to_numpy())
+            errors.append(loaded.loc[loaded["solved"], "error"].to_numpy())
+            flagged += int(g_out["flag"].str.contains("poor_fit|not_converged").sum())
+            n_grains_total += len(g_out)
+        err = np.concatenate(errors)
+        rows.append({
+            "effect": name, "effects": effects.to_dict(), "geometry": geometry,
+            "contacts": int(sum(len(s) for s in solved)),
+            "solved_share": float(np.concatenate(solved).mean()),
+            "median_error": float(np.median(err)) if err.size else float("nan"),
+            "p95_error": float(np.percentile(err, 95)) if err.size else float("nan"),
+            "flagged_share": flagged / n_grains_total,
+            "seconds_per_grain": seconds / n_grains_total,
+        })
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--grains", type=int, default=40)
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--geometry", choices=("true", "detect"), default="true")
+    parser.add_argument("--out", default="out/bench_mismatch.json")
+    args = parser.parse_args()
+    rows = run(args.grains, args.seeds, args.geometry)
+    table = pd.DataFrame(rows)
+    print(f"model mismatch, {args.seeds} frame(s) of {args.grains} disks, r = {RADIUS:g} px, "
+          f"geometry {args.geometry}; contacts above 0.1 of the median load")
+    print(f"{'effect':28s} {'contacts':>8s} {'solved':>7s} {'median':>8s} {'p95':>8s} "
+          f"{'flagged':>8s} {'s/grain':>8s}")
+    for r in table.itertuples():
+        print(f"{r.effect:28s} {r.contacts:8d} {r.solved_share:7.1%} {r.median_error:8.2%} "
+              f"{r.p95_error:8.2%} {r.flagged_share:8.1%} {r.seconds_per_grain:8.3f}")
+    write_json(Path(args.out), {"benchmark": "model mismatch", "rows": rows})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
