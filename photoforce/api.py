@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from photoforce import contacts as contact_stage
-from photoforce import detect, io, solve, stress
+from photoforce import detect, io, quality, solve, stress
 from photoforce.camera import gaussian_blur
 from photoforce.config import CHANNELS, Scene
 from photoforce.executor import Executor
@@ -63,7 +63,10 @@ class FrameResult:
     columns (forces in N, stress in N·m; ``stress_valid`` says which grains' Σ_i is
     measured); ``stress``: the frame's Σ over those grains
     (:func:`photoforce.stress.frame_stress`, one row; empty when none);
-    ``walls``: wall faces (px); ``stage_seconds``: wall-clock time per stage (s).
+    ``walls``: wall faces (px); ``noise``: the fringe image's pixel noise σ between
+    the grains (fraction of full scale: the camera's floor; shot noise makes bright
+    fringes noisier, so a perfect fit's residual is above it); ``stage_seconds``:
+    wall-clock time per stage (s).
     """
 
     name: str
@@ -73,6 +76,7 @@ class FrameResult:
     stress: pd.DataFrame
     walls: dict[str, float]
     frame: io.Frame
+    noise: float = float("nan")
     stage_seconds: dict[str, float] = field(default_factory=dict)
 
     def fit_images(self, grain_id: int) -> FitImages:
@@ -82,12 +86,12 @@ class FrameResult:
     def summary(self) -> dict:
         """The frame's summary row: counts, Γ, τ, τ/Γ (N·m), solved share, seconds."""
         return summary_row(self.name, self.grains, self.contacts, self.stress,
-                           self.stage_seconds, friction=self.scene.friction)
+                           self.stage_seconds, friction=self.scene.friction, noise=self.noise)
 
 
 def summary_row(name: str, grains: pd.DataFrame, contacts: pd.DataFrame,
                 whole: pd.DataFrame, stage_seconds: dict[str, float], *,
-                friction: float) -> dict:
+                friction: float, noise: float) -> dict:
     """One frame's row of ``summary.csv`` from its output tables.
 
     ``n_contacts`` counts valid contacts once each (a grain–grain contact is two
@@ -97,7 +101,8 @@ def summary_row(name: str, grains: pd.DataFrame, contacts: pd.DataFrame,
     Σ (N·m; NaN when no grain is measured); ``z``: mean contact number of the
     non-rattlers over the solved contacts (rattlers: fewer than 3 contacts
     frictionless, 2 with ``friction`` > 0; :func:`photoforce.stress.contact_numbers`);
-    ``seconds``: the stages' total wall-clock time.
+    the truth-free measures of :func:`photoforce.quality.frame_quality` (``noise``:
+    the fringe image's σ); ``seconds``: the stages' total wall-clock time.
     """
     valid = contacts["valid"].to_numpy(dtype=bool) if "valid" in contacts else np.ones(
         len(contacts), bool)
@@ -123,6 +128,7 @@ def summary_row(name: str, grains: pd.DataFrame, contacts: pd.DataFrame,
         "gamma": float(frame_row.get("gamma", np.nan)),
         "tau": float(frame_row.get("tau", np.nan)),
         "tau_over_gamma": float(frame_row.get("tau_over_gamma", np.nan)),
+        **quality.frame_quality(grains, contacts, noise),
         "seconds": round(float(sum(stage_seconds.values())), 3),
     }
 
@@ -227,8 +233,12 @@ def reduce_frame(
                              executor=executor, saturated=frame.saturated, options=options,
                              progress=progress)
     grains, whole = timed("stress", stress.measured_stress, grains, contacts)
+    noise = contact_stage.background_noise(frame.fringe, grains["x_px"], grains["y_px"],
+                                           grains["r_px"])
+    grains["residual_over_noise"] = grains["residual"] / noise if noise > 0 else np.nan
     return FrameResult(name=frame.name, scene=scene, grains=grains, contacts=contacts,
-                       stress=whole, walls=walls, frame=frame, stage_seconds=seconds)
+                       stress=whole, walls=walls, frame=frame, noise=noise,
+                       stage_seconds=seconds)
 
 
 def fit_images(fringe_image: np.ndarray, grains: pd.DataFrame, contacts: pd.DataFrame,

@@ -61,6 +61,7 @@ def process_frame(frame: io.Frame, scene: Scene, out_dir: Path, executor: Execut
         "source": [str(p) for p in frame.paths],
         "walls_px": result.walls,
         "stage_seconds": result.stage_seconds,
+        "noise": result.noise,
         "summary": row,
     }
     write_store(
@@ -89,7 +90,8 @@ def _resumed_row(out_dir: Path, name: str, scene: Scene) -> dict | None:
         return None
     row = meta.get("summary") or summary_row(name, stored["grains"], stored["contacts"],
                                              stored["frame"], meta.get("stage_seconds", {}),
-                                             friction=scene.friction)
+                                             friction=scene.friction,
+                                             noise=meta.get("noise", float("nan")))
     return {**row, "message": "resumed: done before"}
 
 

@@ -1,144 +1,151 @@
-"""Benchmark: one whole 1228-disk frame, detection to forces (target ≤ 60 s on 2 cores).
+"""Benchmark: whole frames through ``run_folder`` (what users run), detection to stress.
 
-    python pipelines/bench_frame.py [--executor processes:2] [--out out/bench_frame.json]
+    python pipelines/bench_frame.py [--executor processes:2] [--sizes 1228]
+                                    [--baseline DIR] [--out out/bench_frame.json]
 
-Renders a walled frictional packing (1228 bidisperse disks, ratio 1.4, μ = 0.5,
-mean 1.5 fringes, realistic 8-bit camera) into a 2240×2240-class frame, writes it
-as a one-frame biax folder, and times `pipeline.run_folder` on it stage by
-stage. Prints the wall time of each stage, the force error of the solved
-contacts against the truth (contacts above 0.1 fringe; unsolved ones reported
-as a fraction, not as errors), the grains' flags and the radius offset the solve
-fitted to the detected disks.
+Renders walled frictional packings (bidisperse, ratio 1.4, μ = 0.5, mean 1.5
+fringes, realistic 8-bit camera; the default 1228 disks make a 2240²-class
+frame), writes each as a one-frame biax folder and times
+:func:`photoforce.pipeline.run_folder` on it: wall-clock seconds of the whole
+call (read, detect, contacts, solve, stress, writing the outputs) and each
+stage's share from the store. Errors against the truth are *vector* errors
+|f − f_true| / |f_true| of the solved contacts above 0.1 of the median load
+(``photoforce.truth.compare_forces``); the share of those contacts left unsolved
+is reported apart. ``--sizes 100,300,1000,3000`` prints seconds per grain
+against N (cost linear in the work means a flat column). ``--baseline DIR`` runs
+the same frames, in the same process order, with the photoforce found in
+``DIR`` (e.g. ``git worktree add /tmp/base <rev>``) and prints the same-run ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from photoforce import contacts as contact_stage
-from photoforce import detect, io, photoelastic, solve
+from photoforce import io, truth
 from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
 from photoforce.executor import make_executor
 from photoforce.packing import jammed_packing, packing_to_scene
+from photoforce.pipeline import run_folder
+from photoforce.store import read_store
 from photoforce.synth import render_frame, write_frame
 
-N_GRAINS, SIDE_PX = 1228, 2240
+PX_PER_GRAIN = 2240 / np.sqrt(1228)  # frame side per √N: the default frame's density
+BASELINE_RUN = """
+import sys, time
+from photoforce.config import load_scene
+from photoforce.executor import make_executor
+from photoforce.pipeline import run_folder
+folder, out, executor = sys.argv[1:4]
+scene = load_scene(folder + "/scene.toml")
+with make_executor(executor) as ex:
+    start = time.perf_counter()
+    run_folder(folder, out, scene, executor=ex)
+    print(time.perf_counter() - start)
+"""
+
+
+def make_folder(n_grains: int, folder: Path, preset: str) -> Scene:
+    """Render one frame of ``n_grains`` disks into ``folder`` (with scene.toml and truth)."""
+    packing = jammed_packing(n_grains, 1e-3, size_ratio=1.4, friction=0.5, walls=True, seed=11)
+    radius = PX_PER_GRAIN * np.sqrt(n_grains) / packing.box[0] / 2
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, walls=True,
+                  blur_px=0.7, preset=preset,
+                  size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)))
+    grains, contacts, info = packing_to_scene(packing, radius_px_small=radius,
+                                              meters_per_pixel=scene.meters_per_pixel,
+                                              fringe_value=scene.fringe_value, mean_fringes=1.5)
+    frame = render_frame(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                         Camera(), seed=1, walls_px=info["walls_px"])
+    write_frame(frame, folder, "frame_0001", scene)
+    io.atomic_write_text(folder / "scene.toml", scene.to_toml())
+    return scene
+
+
+def measure(folder: Path, scene: Scene, executor: str) -> dict:
+    """Time run_folder on one folder and compare its outputs with the truth."""
+    out = folder.parent / f"{folder.name}_out"
+    with make_executor(executor) as pool:
+        start = time.perf_counter()
+        summary = run_folder(folder, out, scene, executor=pool, resume=False)
+        wall = time.perf_counter() - start
+    tables, meta = read_store(out / "frames" / "frame_0001.h5")
+    grains, contacts = tables["grains"], tables["contacts"]
+    table = truth.compare_forces(grains, contacts, *truth.read_truth(folder / "x.png",
+                                                                     "frame_0001"))
+    loaded = table[table["load"] > 0.1]
+    errors = loaded.loc[loaded["solved"], "error"].to_numpy()
+    row = summary.iloc[0]
+    return {
+        "grains": len(grains),
+        "wall_seconds": wall, "stage_seconds": meta["stage_seconds"],
+        "seconds_per_grain": wall / len(grains),
+        "gamma": float(row["gamma"]), "n_stress": int(row["n_stress"]),
+        "flag_counts": dict(Counter(p for f in grains["flag"] for p in f.split(",") if p)),
+        "contacts_loaded": int(len(loaded)),
+        "unsolved_fraction": float(1 - loaded["solved"].mean()),
+        "median_vector_error": float(np.median(errors)) if errors.size else None,
+        "p95_vector_error": float(np.percentile(errors, 95)) if errors.size else None,
+        "radius_offset_px": float(grains["radius_offset_px"].iloc[0]),
+    }
+
+
+def baseline(folder: Path, directory: Path, executor: str) -> float:
+    """Wall seconds of run_folder with the photoforce in ``directory`` (a subprocess)."""
+    env = {**os.environ, "PYTHONPATH": str(directory)}
+    out = folder.parent / f"{folder.name}_baseline"
+    done = subprocess.run([sys.executable, "-c", BASELINE_RUN, str(folder), str(out), executor],
+                          env=env, capture_output=True, text=True, check=True)
+    return float(done.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--executor", default="processes:2")
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--sizes", default="1228", help="comma-separated disk counts")
+    parser.add_argument("--baseline", type=Path, help="a checkout of the code to compare with")
     parser.add_argument("--out", default="out/bench_frame.json", type=Path)
     args = parser.parse_args()
-
-    packing = jammed_packing(N_GRAINS, 1e-3, size_ratio=1.4, friction=0.5, walls=True, seed=11)
-    radius = SIDE_PX / packing.box[0] / 2
-    scene = Scene(
-        meters_per_pixel=1e-4,
-        fringe_value=200.0,
-        friction=0.5,
-        walls=True,
-        blur_px=0.7,
-        preset=args.preset,
-        size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)),
-    )
-    grains, contacts, info = packing_to_scene(
-        packing,
-        radius_px_small=radius,
-        meters_per_pixel=scene.meters_per_pixel,
-        fringe_value=scene.fringe_value,
-        mean_fringes=1.5,
-    )
-    frame = render_frame(
-        grains,
-        contacts,
-        scene,
-        (info["height_px"], info["width_px"]),
-        Camera(),
-        seed=1,
-        walls_px=info["walls_px"],
-    )
-    times = {}
-    with tempfile.TemporaryDirectory() as folder, make_executor(args.executor) as executor:
-        write_frame(frame, folder, "frame_0001", scene)
-        t0 = time.perf_counter()
-        image = io.read_frame(io.list_frames(folder, scene)[0], scene)
-        times["read"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        found = detect.detect_disks(image.particle, scene)
-        walls = detect.detect_walls(image.particle, scene, grains=found)
-        found = detect.mark_edges(found, image.particle.shape, scene, walls)
-        times["detect"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        candidates = contact_stage.find_contacts(found, image.fringe, scene, walls=walls)
-        times["contacts"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        g_out, c_out = solve.solve_frame(
-            image.fringe, found, candidates, scene, executor=executor, saturated=image.saturated
-        )
-        times["solve"] = time.perf_counter() - t0
-    total = sum(times.values())
-
-    # Force error of solved contacts against the truth, matched by grain centres.
-    _, idx = cKDTree(frame.grains[["x_px", "y_px"]]).query(g_out[["x_px", "y_px"]])
-    to_true = dict(zip(g_out["id"], frame.grains["id"].to_numpy()[idx], strict=True))
-    truth = {
-        (i, j, w if isinstance(w, str) else ""): (fn, ft)
-        for i, j, w, fn, ft in contacts[["i", "j", "wall", "f_n", "f_t"]].itertuples(index=False)
-    }
-    diameter = 2 * frame.grains.set_index("id")["r"]
-    errors, unsolved, strong = [], 0, 0
-    for row in c_out.itertuples(index=False):
-        key = (to_true[row.i], to_true.get(row.j, -1), row.wall if row.j == -1 else "")
-        if key not in truth:
-            continue
-        f_true = np.hypot(*truth[key])
-        if photoelastic.fringe_number(f_true, diameter[key[0]], scene.fringe_value) < 0.1:
-            continue
-        strong += 1
-        if not row.solved:
-            unsolved += 1
-            continue
-        errors.append(abs(np.hypot(row.f_n, row.f_t) - f_true) / f_true)
-    errors = np.array(errors)
-    result = {
-        "grains": len(g_out),
-        "image_px": list(image.fringe.shape),
-        "executor": args.executor,
-        "preset": args.preset,
-        "seconds": times,
-        "total_seconds": total,
-        "target_seconds": 60.0,
-        "grains_flagged": float((g_out["flag"] != "").mean()),
-        "flag_counts": dict(Counter(part for flag in g_out["flag"] for part in flag.split(",")
-                                    if part)),
-        "radius_offset_px": float(g_out["radius_offset_px"].iloc[0]),
-        "contacts_above_0.1_fringe": strong,
-        "unsolved_fraction": unsolved / max(strong, 1),
-        "median_rel_error": float(np.median(errors)) if errors.size else None,
-        "p95_rel_error": float(np.percentile(errors, 95)) if errors.size else None,
-    }
-    print(f"{'stage':<10} {'seconds':>8}")
-    for stage, seconds in times.items():
-        print(f"{stage:<10} {seconds:>8.2f}")
-    print(f"{'total':<10} {total:>8.2f}   (target 60 s, {args.executor}, preset {args.preset})")
-    print(
-        f"grains {len(g_out)}, flagged {result['grains_flagged']:.1%}; contacts > 0.1 fringe "
-        f"{strong}, unsolved {result['unsolved_fraction']:.1%}; solved: median error "
-        f"{result['median_rel_error']:.2%}, p95 {result['p95_rel_error']:.2%}"
-    )
-    print(f"flags: {result['flag_counts']}; radius offset fitted "
-          f"{result['radius_offset_px']:+.3f} px")
-    io.write_json(args.out, result)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(s) for s in args.sizes.split(",")):
+            folder = Path(tmp) / f"n{n}"
+            scene = make_folder(n, folder, args.preset)
+            row = {"n": n, **measure(folder, scene, args.executor)}
+            if args.baseline:
+                row["baseline_wall_seconds"] = baseline(folder, args.baseline, args.executor)
+                row["ratio_to_baseline"] = row["wall_seconds"] / row["baseline_wall_seconds"]
+            rows.append(row)
+    print(f"whole frames through run_folder, {args.executor}, preset {args.preset}")
+    print(f"{'disks':>6} {'wall s':>8} {'s/grain':>8} {'detect':>7} {'contacts':>8} {'solve':>7} "
+          f"{'stress':>7} {'unsolved':>8} {'median':>8} {'p95':>8}" +
+          (f" {'baseline':>9} {'ratio':>6}" if args.baseline else ""))
+    for r in rows:
+        st = r["stage_seconds"]
+        line = (f"{r['n']:6d} {r['wall_seconds']:8.2f} {r['seconds_per_grain']:8.4f} "
+                f"{st['detect']:7.2f} {st['contacts']:8.2f} {st['solve']:7.2f} "
+                f"{st['stress']:7.2f} {r['unsolved_fraction']:8.2%} "
+                f"{r['median_vector_error']:8.3%} {r['p95_vector_error']:8.3%}")
+        if args.baseline:
+            line += f" {r['baseline_wall_seconds']:9.2f} {r['ratio_to_baseline']:6.2f}"
+        print(line)
+    for r in rows:
+        print(f"{r['n']} disks: flags {r['flag_counts']}, radius offset "
+              f"{r['radius_offset_px']:+.3f} px, Γ {r['gamma']:.4g}, stress on {r['n_stress']}")
+    io.atomic_write_text(args.out, json.dumps({"benchmark": "whole frame", "rows": rows},
+                                              indent=2) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

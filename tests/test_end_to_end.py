@@ -50,6 +50,9 @@ def test_frame_stress_in_the_summary_equals_the_truth(sample_run, name):
     frame = read_store(out / "frames" / f"{name}.h5")[0]["frame"].iloc[0]
     for part in ("sxx", "syy", "sxy"):
         assert abs(frame[part] - true_row[part]) <= 5e-3 * gamma, part
+    # the truth-free measures agree: both sides of a contact, and each grain's balance
+    assert row["two_sided_n"] > 150 and row["two_sided_median"] < 0.01
+    assert row["imbalance_median"] < 0.01
 
 
 @pytest.mark.parametrize("name", FRAMES)
