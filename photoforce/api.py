@@ -266,6 +266,8 @@ def fit_images(fringe_image: np.ndarray, grains: pd.DataFrame, contacts: pd.Data
     inside = np.hypot(xx - cx, yy - cy) < r_px - RIM_BAND_PX
     observed = np.where(inside, observed, np.nan)
     own = contacts[contacts["i"] == grain_id]
+    if "valid" in own:  # rejected candidates are not contacts
+        own = own[own["valid"].to_numpy(dtype=bool)]
     f_n = own["f_n_fit"] if "f_n_fit" in own else own["f_n"]
     f_t = own["f_t_fit"] if "f_t_fit" in own else own["f_t"]
     levels = (float(grain.get("i0", np.nan)), float(grain.get("background", np.nan)))

@@ -58,7 +58,7 @@ def process_frame(frame: io.Frame, scene: Scene, out_dir: Path, executor: Execut
     meta = {
         "scene_toml": scene.to_toml(),
         "stages": frame_stages(scene),
-        "source": [str(p) for p in frame.paths],
+        "source": [str(p.resolve()) for p in frame.paths],
         "walls_px": result.walls,
         "stage_seconds": result.stage_seconds,
         "noise": result.noise,

@@ -150,16 +150,18 @@ def measured_stress(
     """
     known, used = stress_inputs(grains, contacts)
     columns = [c for c in ("frame", "id", "x", "y", "r") if c in grains.columns]
-    per_grain = grain_stress(grains.loc[known, columns], used) if known.any() else None
     tensor = ["sxx", "sxy", "syx", "syy", "gamma", "tau", "angle"]
     out = grains.drop(columns=[c for c in tensor + ["stress_valid"] if c in grains.columns])
-    if per_grain is None:
+    if known.any():
+        # every grain enters (a measured grain's neighbour may be unmeasured); only the
+        # measured ones keep their tensor
+        per_grain = grain_stress(grains[columns], used)
+        per_grain.loc[~known, tensor] = np.nan
+        out[tensor] = per_grain[tensor].to_numpy()
+        whole = frame_stress(per_grain[known])
+    else:
         out = out.assign(**{c: np.nan for c in tensor})
         whole = pd.DataFrame()
-    else:
-        keys = [c for c in ("frame", "id") if c in grains.columns]
-        out = out.merge(per_grain[keys + tensor], on=keys, how="left")
-        whole = frame_stress(per_grain)
     out["stress_valid"] = known
     return out, whole
 

@@ -158,3 +158,23 @@ def test_bad_input_is_a_one_line_error():
     assert "\n" not in str(err.value)
     with pytest.raises(TableError, match="frame column"):
         stress.grain_stress(grains.assign(frame=1), contacts)
+
+
+def test_measured_stress_of_a_grain_whose_neighbour_is_unmeasured():
+    """Grain 0 (all valid contacts solved) touches grain 1 (an unsolved wall contact)."""
+    grains = pd.DataFrame({"id": [0, 1], "x": [0.0, 2.0], "y": [0.0, 0.0], "r": [1.0, 1.0]})
+    contacts = pd.DataFrame({
+        "contact_id": [0, 0, 1, 2], "i": [0, 1, 0, 1], "j": [1, 0, -1, -1],
+        "wall": ["", "", "left", "right"], "beta": [0.0, np.pi, np.pi, 0.0],
+        "f_n": [1.0, 1.0, 1.0, np.nan], "f_t": [0.0, 0.0, 0.0, np.nan],
+        "valid": [True, True, True, True], "solved": [True, True, True, False],
+    })
+    out, whole = stress.measured_stress(grains, contacts)
+    assert list(out["stress_valid"]) == [True, False]
+    assert out.loc[0, "gamma"] == pytest.approx(2.0) and np.isnan(out.loc[1, "gamma"])
+    assert whole["n_grains"].iloc[0] == 1 and whole["gamma"].iloc[0] == pytest.approx(2.0)
+    # a rejected candidate is no contact: it does not make grain 1 unmeasured
+    rejected = contacts.assign(valid=[True, True, True, False])
+    out, whole = stress.measured_stress(grains, rejected)
+    assert list(out["stress_valid"]) == [True, True]
+    assert whole["gamma"].iloc[0] == pytest.approx(2.0 + 1.0)  # grain 1: its one valid contact
