@@ -8,6 +8,10 @@ from photoforce import photoelastic as pe
 from photoforce import solve, synth
 from photoforce.camera import NOISELESS, Camera
 from photoforce.config import Scene, SizeClass
+from photoforce.solve import calibrate, grain
+from photoforce.solve.model import sample_mask
+from photoforce.solve.optimise import levenberg_marquardt
+from photoforce.solve.start import GradientMap
 from photoforce.tables import WALL
 
 MPP, FS = 1e-4, 200.0
@@ -84,13 +88,13 @@ def test_rescue_recovers_a_grain_whose_start_failed(monkeypatch):
     scene = make_scene()
     beta, f_n, f_t = balanced_load(rng, 4, 6.0, 30)
     image, cx, cy = render_grain(beta, f_n, f_t, 30, scene)
-    real_start = solve._gradient_start
+    real_start = grain.gradient_start
 
     def collapsed(*args, **kwargs):
         gmap, _ = real_start(*args, **kwargs)
         return gmap, 0.05 * pe.pack_forces(f_n, f_t)
 
-    monkeypatch.setattr(solve, "_gradient_start", collapsed)
+    monkeypatch.setattr(grain, "gradient_start", collapsed)
     kw = dict(gain=1.0, background=0.0)
     plain = solve.solve_grain(image, cx, cy, 30, beta, scene,
                               options=solve.solve_options(scene, rescue_rounds=0), **kw)
@@ -108,10 +112,10 @@ def test_gradient_map_minimum_is_near_the_true_load():
         scene = make_scene(blur=camera.blur_px)
         beta, f_n, f_t = balanced_load(rng, 4, 6.0, 30)
         image, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=camera, seed=3)
-        gmap = solve._GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
-                                  (camera.gain, camera.background), False)
+        gmap = GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
+                           (camera.gain, camera.background), False)
         theta = pe.pack_forces(f_n, f_t)
-        p, *_ = solve._levenberg_marquardt(gmap, theta, 0.5, False, 50, 1e-10)
+        p = levenberg_marquardt(gmap, theta, 0.5, False, 50, 1e-10).p
         f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
         assert np.max(np.abs(p - theta)) < tol * f_1
 
@@ -126,10 +130,10 @@ def test_misfit_limit_follows_the_frame_noise():
                               gain=0.9, theta=np.ones(2))
 
     noisy = [fit(0.9 * 0.011)] * 9 + [fit(0.9 * 0.05)]
-    assert solve._misfit_limit(noisy, opts) == pytest.approx(0.033)
-    assert solve._misfit_limit([fit(1e-6)] * 5, opts) == opts.misfit_floor
-    assert solve._misfit_limit([fit(0.04)] * 5, opts) == opts.misfit
-    poor = solve._poor(fit(0.05, "not_converged"))
+    assert calibrate.misfit_limit(noisy, opts) == pytest.approx(0.033)
+    assert calibrate.misfit_limit([fit(1e-6)] * 5, opts) == opts.misfit_floor
+    assert calibrate.misfit_limit([fit(0.04)] * 5, opts) == opts.misfit
+    poor = calibrate.mark_poor(fit(0.05, "not_converged"))
     assert poor.flag == "poor_fit,not_converged" and not poor.solved
 
 
@@ -349,7 +353,7 @@ def test_grain_model_jacobian_matches_the_reference_and_finite_differences(polar
     beta, f_n, f_t = balanced_load(rng, 4, 2.0, 30)
     shape, cx, cy = (78, 78), 38.3, 37.8
     opts = solve.solve_options(scene)
-    sample = solve._sample_mask(shape, cx, cy, 30, beta, opts)
+    sample = sample_mask(shape, cx, cy, 30, beta, opts)
     model = solve.GrainModel(shape, cx, cy, 30, beta, sample, scene=scene, oversample=2,
                              frictionless=False)
     theta = pe.pack_forces(f_n, f_t)
@@ -357,7 +361,7 @@ def test_grain_model_jacobian_matches_the_reference_and_finite_differences(polar
     ref_v, ref_j = pe.intensity_jacobian(model.a, model.b, theta, FS, polariscope)
     pix = model.average @ np.column_stack((ref_v, ref_j))
     pix[:, 0] -= model.outside * model.fraction
-    ref = model._blur(pix)
+    ref = model.blur(pix)
     np.testing.assert_allclose(value, model.outside + ref[:, 0], atol=1e-12)
     np.testing.assert_allclose(jac, ref[:, 1:], atol=1e-9 * np.abs(ref[:, 1:]).max())
     np.testing.assert_allclose(model.light(theta, jac=False)[0], value, atol=1e-12)
@@ -374,8 +378,8 @@ def test_gradient_map_jacobian_matches_finite_differences():
     scene = make_scene(blur=0.7)
     beta, f_n, f_t = balanced_load(rng, 4, 3.0, 30)
     image, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=Camera(), seed=1)
-    gmap = solve._GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
-                              (0.9, 0.04), False)
+    gmap = GradientMap(image, cx, cy, 30, beta, scene, solve.solve_options(scene),
+                       (0.9, 0.04), False)
     theta = pe.pack_forces(f_n, f_t)
     r, jac = gmap(theta)
     np.testing.assert_allclose(gmap(theta, jac=False)[0], r)
@@ -385,3 +389,17 @@ def test_gradient_map_jacobian_matches_finite_differences():
         step[col] = h
         fd = (gmap(theta + step, False)[0] - gmap(theta - step, False)[0]) / (2 * h)
         np.testing.assert_allclose(jac[:, col], fd, atol=1e-4 * np.abs(jac).max())
+
+
+def test_saturation_threshold_follows_the_bit_depth():
+    """Half a count below full scale: the 8-bit rule by default, finer at 16 bits; a mask
+    read with the image is used as it is."""
+    from photoforce.solve.model import saturated_pixels, saturation_threshold
+
+    assert saturation_threshold() == saturation_threshold(8) == 1.0 - 0.5 / 255
+    assert saturation_threshold(16) == 1.0 - 0.5 / 65535
+    image = np.array([0.998, 0.999, 0.999995, 1.0])
+    assert saturated_pixels(image).tolist() == [False, True, True, True]
+    assert saturated_pixels(image, bit_depth=16).tolist() == [False, False, True, True]
+    mask = np.array([True, False, False, False])
+    assert saturated_pixels(image, mask, bit_depth=16).tolist() == mask.tolist()

@@ -25,6 +25,7 @@ from pathlib import Path
 import pandas as pd
 
 from photoforce import __version__
+from photoforce.errors import InputError
 from photoforce.io import atomic_write_text, write_csv
 from photoforce.pipeline import frame_stages
 from photoforce.report import page, quality, sections
@@ -57,7 +58,7 @@ def write_report(out_dir: str | Path, *, presets: bool = True) -> Path:
 
     Raises
     ------
-    ValueError
+    photoforce.errors.InputError
         One line, when ``out_dir`` is not a run output (no ``summary.csv``); a broken
         ``scene.toml`` is a :class:`photoforce.config.ConfigError`.
     """
@@ -70,7 +71,7 @@ def write_report(out_dir: str | Path, *, presets: bool = True) -> Path:
         contents.append((f"frame-{k}", f"Frame {name}"))
         try:
             frame = read_frame_output(run, name)
-        except ValueError as exc:
+        except InputError as exc:
             frame_parts.append(sections.unreadable_frame(k, name, str(exc)))
             continue
         log.info("report: frame %s", name)

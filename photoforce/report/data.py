@@ -18,6 +18,7 @@ import pandas as pd
 from photoforce import io
 from photoforce.api import load_frame
 from photoforce.config import Scene, load_scene
+from photoforce.errors import InputError
 from photoforce.store import read_store
 from photoforce.truth import read_truth
 
@@ -85,14 +86,14 @@ def read_run_output(folder: str | Path) -> RunOutput:
 
     Raises
     ------
-    ValueError
+    photoforce.errors.InputError
         One line, when ``folder`` has no ``summary.csv`` (not a run output); a missing
         or broken ``scene.toml`` is a :class:`photoforce.config.ConfigError`.
     """
     folder = Path(folder)
     path = folder / "summary.csv"
     if not path.is_file():
-        raise ValueError(f"{folder}: no summary.csv (not a photoforce run output folder)")
+        raise InputError(f"{folder}: no summary.csv (not a photoforce run output folder)")
     summary = pd.read_csv(path, keep_default_na=False, dtype={c: str for c in TEXT_COLUMNS})
     for column in summary.columns:
         if column not in TEXT_COLUMNS:
@@ -113,8 +114,9 @@ def frame_source(sources: tuple[Path, ...]) -> Path | tuple[Path, Path]:
 def read_frame_output(run: RunOutput, name: str) -> FrameOutput:
     """One ok frame's store, its photograph read back, and its truth when present.
 
-    Raises ``ValueError`` (one line) when the store cannot be read; an image that is
-    gone is not an error (``image`` None, ``image_problem`` says why).
+    Raises :class:`~photoforce.errors.InputError` (one line) when the store cannot be
+    read; an image that is gone is not an error (``image`` None, ``image_problem``
+    says why).
     """
     tables, meta = read_store(run.store_path(name))
     sources = tuple(Path(p) for p in meta.get("source") or ())

@@ -1,0 +1,82 @@
+"""The solver's output tables: grain and contact rows from the fits and the network."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from photoforce.config import Scene
+from photoforce.solve.grain import GrainFit
+from photoforce.solve.network import reconcile
+from photoforce.tables import WALL, force_vectors
+
+
+def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFrame,
+                 rows: list[np.ndarray], scene: Scene) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Assemble the output grain and contact tables from the fits.
+
+    Parameters
+    ----------
+    fits : list of GrainFit
+        One per grain, in the order of ``grains``.
+    grains : pandas.DataFrame
+        The grains as output (radii with the frame's offset).
+    contacts : pandas.DataFrame
+        Directed contact rows, index 0…n−1.
+    rows : list of numpy.ndarray
+        Each grain's rows of ``contacts`` (positions).
+    scene : Scene
+        Friction (reconciliation).
+
+    Returns
+    -------
+    grains_out, contacts_out : pandas.DataFrame
+        With the columns :func:`photoforce.solve.solve_frame` documents; contact
+        forces reconciled over the network (:func:`photoforce.solve.network.reconcile`).
+    """
+    f_n, f_t, e_n, e_t, sides = reconcile(fits, rows, contacts, scene.frictionless,
+                                          scene.friction)
+    c = contacts.copy()
+    c["f_n"], c["f_t"], c["f_n_err"], c["f_t_err"], c["sides"] = f_n, f_t, e_n, e_t, sides
+    c["f_n_fit"], c["f_t_fit"] = np.nan, np.nan
+    for fit, rr in zip(fits, rows, strict=True):
+        if fit.theta is not None:
+            c.loc[rr, "f_n_fit"] = fit.f_n
+            c.loc[rr, "f_t_fit"] = fit.f_t
+    c["solved"] = np.isfinite(c["f_n"].to_numpy())
+    c["flag"] = _contact_flags(c, dict(zip(grains["id"], (f.flag for f in fits), strict=True)))
+
+    g = grains.copy()
+    g["solved"] = [f.solved for f in fits]
+    g["flag"] = [f.flag for f in fits]
+    g["residual"] = [f.residual for f in fits]
+    g["converged"] = [f.converged for f in fits]
+    g["cond"] = [f.cond for f in fits]
+    g["n_contacts"] = [len(r) for r in rows]
+    g["n_pixels"] = [f.n_pixels for f in fits]
+    g["i0"] = [f.gain for f in fits]
+    g["background"] = [f.background for f in fits]
+    net = np.full(len(g), np.nan)
+    vectors = force_vectors(c)
+    for k, rr in enumerate(rows):
+        total = c["f_n"].to_numpy()[rr].sum()
+        if fits[k].solved and total > 0:
+            net[k] = np.hypot(*vectors[rr].sum(axis=0)) / total
+    g["net_force"] = net
+    return g, c
+
+
+def _contact_flags(contacts: pd.DataFrame, flag_of: dict) -> list[str]:
+    """Per contact row: "" when solved, else why not (each side's grain flag, or the wall)."""
+    why = []
+    for i, j, wall, ok in contacts[["i", "j", "wall", "solved"]].itertuples(index=False):
+        if ok:
+            why.append("")
+            continue
+        parts = [f"grain {i}: {flag_of.get(i) or 'unsolved'}"]
+        if j != WALL:
+            parts.append(f"grain {j}: {flag_of.get(j) or 'unsolved'}")
+        else:
+            parts.append(f"{wall} wall: seen from one side")
+        why.append("; ".join(parts))
+    return why

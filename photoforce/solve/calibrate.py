@@ -1,0 +1,166 @@
+"""Per-frame calibration of the solve: levels, the radius offset and the poor-fit limit.
+
+A frame is calibrated on the grains with the most fringes (largest G²), where gain
+and force are not degenerate: their median levels serve every grain, one radius
+offset for all disks is fitted to the fringe image (a detector's radius bias moves
+the contact points), and the poor-fit limit follows the frame's own noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+
+from photoforce.solve.grain import GrainFit
+from photoforce.solve.model import grain_window
+from photoforce.solve.options import SolveOptions
+
+CALIBRATION_SHARE = 8  # at most 1/8 of a frame's grains calibrate it: most are fitted at its levels
+MIN_CALIBRATION_GRAINS = 4  # but at least four: their medians must not rest on one grain
+G2_INNER_FRACTION = 0.7  # grains ranked by G² on the inner 0.7 r: the rim's shading left out
+MIN_RADIUS_GRAINS = 3  # fewer well-fitted calibration grains: no radius offset is fitted
+RADIUS_MISFIT_SLACK = 2.0  # a radius bias alone can lift a misfit past `misfit`: accept twice that
+RADIUS_GRID = (-1.0, -0.5, 0.0, 0.5, 1.0)  # first offsets tried (× radius_range)
+RADIUS_EXTEND = (0.5, 1.0)  # steps past the grid's end (× radius_range) when its lowest is there
+RADIUS_EXTENSIONS = 2  # at most this many such extensions
+RADIUS_FINE_WIDTH = 0.25  # the refinement's grid is a quarter as wide ...
+RADIUS_FINE = (-0.5, 0.0, 0.5)  # ... at these offsets about the first vertex (× width × range)
+RADIUS_REFIT_ITER = 10  # LM iterations of a refit at one offset: only the misfit's change matters
+RADIUS_REFIT_FTOL = 1e-5  # and their tolerance, looser than a full fit's
+
+#: ``fit_at(delta, which, options, starts=None)``: the fits of the grains at positions
+#: ``which`` with every radius offset by ``delta`` (px), from ``starts[k]`` when given.
+FitAt = Callable[..., list[GrainFit]]
+
+
+def grain_g2(image: np.ndarray, x_px: float, y_px: float, r_px: float) -> float:
+    """Mean squared gradient ((full scale / px)²) over a grain's inner disk (ranks grains)."""
+    (r0, r1, c0, c1), _ = grain_window(x_px, y_px, G2_INNER_FRACTION * r_px, 0, image.shape)
+    patch = image[r0:r1, c0:c1]
+    if patch.shape[0] < 3 or patch.shape[1] < 3:  # too small for a central difference inside
+        return 0.0
+    gy, gx = np.gradient(patch)
+    return float(np.mean(gx**2 + gy**2))
+
+
+def calibration_order(image: np.ndarray, grains: pd.DataFrame, count: int) -> np.ndarray:
+    """Positions of the calibration grains: most fringes (largest G²) first.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        Fringe image (fractions of full scale).
+    grains : pandas.DataFrame
+        ``x_px``, ``y_px``, ``r_px``.
+    count : int
+        Wanted; at most an eighth of the grains (:data:`CALIBRATION_SHARE`), at least
+        :data:`MIN_CALIBRATION_GRAINS`.
+
+    Returns
+    -------
+    numpy.ndarray
+        Row positions in ``grains``.
+    """
+    g2 = np.array([grain_g2(image, row.x_px, row.y_px, row.r_px) for row in grains.itertuples()])
+    count = min(count, max(MIN_CALIBRATION_GRAINS, len(grains) // CALIBRATION_SHARE))
+    return np.argsort(-g2)[:count]
+
+
+def calibrate_levels(fits: list[GrainFit]) -> tuple[float, float] | None:
+    """Frame (gain, background): medians over converged fits with fitted levels, or None."""
+    good = [f for f in fits if f.solved and f.converged and np.isfinite(f.gain)]
+    if not good:
+        return None
+    return float(np.median([f.gain for f in good])), float(np.median([f.background for f in good]))
+
+
+def misfit_limit(fits: list[GrainFit], opts: SolveOptions) -> float:
+    """RMS misfit (× gain) above which a fit in this frame is poor.
+
+    ``misfit_noise`` times the median misfit of the frame's solved, converged fits (the
+    image noise and model error), at least ``misfit_floor`` and at most ``misfit``
+    (see :class:`~photoforce.solve.options.SolveOptions`).
+    """
+    seen = [f.residual / f.gain for f in fits if f.solved and f.converged and f.gain > 0]
+    if not seen:
+        return opts.misfit
+    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor, opts.misfit))
+
+
+def mark_poor(fit: GrainFit) -> GrainFit:
+    """The fit flagged ``poor_fit`` (its misfit is above the frame's limit)."""
+    if "poor_fit" in fit.flag:
+        return fit
+    return dataclasses.replace(fit, flag=",".join(["poor_fit", *filter(None, fit.flag.split(","))]))
+
+
+def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOptions):
+    """One radius offset (px) for the frame's detected disks, from the fringe image.
+
+    A detector's radius bias (a dark rim shading moves the particle image's half level
+    inward) shifts the contact points and so the Flamant field that dominates near
+    them. The calibration grains whose misfit is below :data:`RADIUS_MISFIT_SLACK` ×
+    ``misfit`` are refitted from their forces with every radius offset by δ ∈
+    ``opts.radius_range`` × :data:`RADIUS_GRID` (extended past an end holding the
+    lowest); a parabola through the lowest median squared misfit and its neighbours,
+    refined once on a grid :data:`RADIUS_FINE_WIDTH` as wide, gives δ.
+
+    Parameters
+    ----------
+    fit_at : FitAt
+        Fits the calibration grains at an offset.
+    order : numpy.ndarray
+        Positions of the calibration grains.
+    fits : list of GrainFit
+        Their fits at δ = 0.
+    opts : SolveOptions
+        The calibration's options (``misfit``, ``radius_range``).
+
+    Returns
+    -------
+    delta : float
+        The offset (px); 0 when fewer than :data:`MIN_RADIUS_GRAINS` grains qualify.
+    fits : list of GrainFit
+        The calibration fits at δ (``fits`` as given for δ = 0).
+    """
+    good = [k for k, f in zip(order, fits, strict=True)
+            if f.theta is not None and f.residual <= RADIUS_MISFIT_SLACK * opts.misfit * f.gain]
+    if len(good) < MIN_RADIUS_GRAINS:
+        return 0.0, fits
+    start = {k: (f.f_n, f.f_t) for k, f in zip(order, fits, strict=True)}
+    refit = dataclasses.replace(opts, max_iter=RADIUS_REFIT_ITER, ftol=RADIUS_REFIT_FTOL)
+
+    def misfit(deltas):
+        # from the grain's forces; only the misfit's change with δ matters
+        return np.array([np.median([(f.residual / f.gain) ** 2 if f.theta is not None
+                                    else np.inf for f in fit_at(delta, good, refit, start)])
+                         for delta in deltas])
+
+    deltas = opts.radius_range * np.array(RADIUS_GRID)
+    grid = dict(zip(deltas, misfit(deltas), strict=True))
+    for _ in range(RADIUS_EXTENSIONS):  # a minimum at the grid's end: extend the grid that way
+        ends, best = (min(grid), max(grid)), min(grid, key=grid.get)
+        if best not in ends:
+            break
+        more = best + np.sign(best) * opts.radius_range * np.array(RADIUS_EXTEND)
+        grid.update(zip(more, misfit(more), strict=True))
+    deltas = np.array(sorted(grid))
+    delta = _vertex(deltas, np.array([grid[x] for x in deltas]))
+    fine = delta + RADIUS_FINE_WIDTH * opts.radius_range * np.array(RADIUS_FINE)
+    delta = _vertex(fine, misfit(fine))
+    return delta, fit_at(delta, order, opts)
+
+
+def _vertex(deltas: np.ndarray, cost: np.ndarray) -> float:
+    """Vertex of the parabola through the lowest cost and its neighbours, within them.
+
+    The lowest itself where the three points do not curve upwards.
+    """
+    i = int(np.clip(np.argmin(cost), 1, len(deltas) - 2))
+    a, b, _ = np.polyfit(deltas[i - 1:i + 2], cost[i - 1:i + 2], 2)
+    if not np.isfinite(a) or a <= 0:
+        return float(deltas[np.argmin(cost)])
+    return float(np.clip(-b / (2 * a), deltas[i - 1], deltas[i + 1]))

@@ -1,0 +1,360 @@
+"""Where a grain's intensity fit starts: the gradient map, its scans and the rescue.
+
+No search over fringe orders of the intensity: the squared image gradient is fitted
+first (:class:`GradientMap`). Demodulated by the pixel's own phase, 4I(1 − I), it is
+a smooth function of the local fringe density |∇N| instead of oscillating with every
+fringe: a scan of uniform loads, then LM in f_n alone, then in (f_n, f_t), give each
+contact's load to a few tenths of a fringe (:func:`gradient_start`). When the
+intensity fit from there fails, :func:`rescue_starts` offers other minima of the map
+(one-contact scans and per-contact rescalings); :func:`scale_scan` gives further
+starts along the ray of the first.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from photoforce import photoelastic as pe
+from photoforce.solve.model import one_fringe_force, sample_mask
+from photoforce.solve.network import balance_matrix
+from photoforce.solve.optimise import LMResult, levenberg_marquardt, project_cone
+
+MAP_STRIDE = 2  # the map uses every 2nd pixel row and column: it is smooth, a quarter suffices
+MAP_STEP_PX = 0.25  # half step (px) of the central differences of the bases (∇a, ∇b)
+MAP_WIDEN_PX = 1.0  # rim band and contact discs widened by a pixel: the gradient reaches one more
+RESCUE_FACTORS = (0.3, 0.6, 1.5)  # a contact's load rescaled by these: weaker and stiffer minima
+DISTINCT_FRINGES = 0.25  # minima closer than this (fringes, any entry) are the same start
+SCALE_SCAN_RANGE = (0.8, 1.25)  # the ray scan's scale s spans ±25 %, geometrically
+SCALE_SCAN_SELF = 0.03  # minima with |ln s| below this are the start itself
+
+
+class GradientMap:
+    """The squared image gradient near a grain as a smooth function of θ (the start's model).
+
+    Locally the fringe pattern is a plane wave I = ½ − ½A cos 2πN of f = ∇N
+    fringes/px and contrast A (sampled at 2×2 points per pixel, blurred: A < 1 at
+    high f, aliased above 0.5/px); its squared central-difference gradient is
+    ¼ q(f) A² sin² 2πN, q = sin² 2πf_x + sin² 2πf_y (:meth:`_power`). The pixel's
+    own phase is read off the image, A² sin² 2πN = A² − 1 + 4I(1 − I), so the
+    model is a smooth function of |∇N| that does not oscillate with each fringe:
+    fitting it gives each contact's load to a few tenths of a fringe without a
+    search over fringe orders.
+
+    Parameters
+    ----------
+    patch : numpy.ndarray
+        The grain's patch of the fringe image (fractions of full scale).
+    cx, cy, r_px : float
+        Disk in patch pixel coordinates (px).
+    beta : numpy.ndarray
+        Contact angles (rad).
+    scene : Scene
+        Pixel size, fringe value and blur.
+    opts : SolveOptions
+        The rim band and contact discs (widened by :data:`MAP_WIDEN_PX`).
+    levels : tuple of float
+        (gain, background) taken off the patch (fractions of full scale).
+    frictionless : bool
+        θ holds f_n only.
+    stride : int
+        Every ``stride``-th pixel row and column is used.
+
+    Attributes
+    ----------
+    data : numpy.ndarray
+        The image's squared central-difference gradient (levels removed).
+    phase : numpy.ndarray
+        4I(1 − I) at the same pixels.
+    m : int
+        Length of θ; a map is an LM problem (:mod:`photoforce.solve.optimise`).
+    """
+
+    def __init__(self, patch, cx, cy, r_px, beta, scene, opts, levels, frictionless,
+                 stride=MAP_STRIDE):
+        gain, background = levels
+        h, w = patch.shape
+        rows, cols = np.mgrid[0:h, 0:w]
+        gy, gx = np.gradient((patch - background) / gain)
+        mask = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True,
+                           widen_px=MAP_WIDEN_PX)
+        light = np.clip((patch - background) / gain, 0.0, 1.0)
+        sel = mask & (rows % stride == 0) & (cols % stride == 0)
+        self.data = (gx * gx + gy * gy)[sel]
+        self.phase = 4.0 * light[sel] * (1.0 - light[sel])  # A² sin²(2πN) at full contrast
+        mpp, radius, step = scene.meters_per_pixel, r_px * scene.meters_per_pixel, MAP_STEP_PX
+        x, y = (cols[sel] - cx) * mpp, (rows[sel] - cy) * mpp
+
+        def basis(dx, dy):
+            a, b = pe.difference_basis(x + dx * mpp, y + dy * mpp, beta, radius)
+            return (a[:, 0::2], b[:, 0::2]) if frictionless else (a, b)
+
+        a, b = basis(0.0, 0.0)
+        (a1, b1), (a0, b0) = basis(step, 0.0), basis(-step, 0.0)
+        ax, bx = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        (a1, b1), (a0, b0) = basis(0.0, step), basis(0.0, -step)
+        ay, by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        self.fringe_value, self.blur_px = scene.fringe_value, scene.blur_px
+        # All six bases in one (6, n, m) stack: one product per evaluation.
+        self._set_stack(np.stack((a, b, ax, ay, bx, by)))
+
+    def _set_stack(self, stack):
+        self._stack = np.ascontiguousarray(stack)
+        self.m = self._stack.shape[2]
+        self._flat = self._stack.reshape(-1, self.m)
+
+    def normal(self) -> GradientMap:
+        """The same map in f_n alone (the even columns of a frictional map's bases)."""
+        view = copy.copy(self)
+        view._set_stack(self._stack[:, :, 0::2])
+        return view
+
+    def _power(self, fx, fy):
+        """Squared central-difference gradient of a plane fringe wave at each pixel's phase.
+
+        (fx, fy): fringes/px. The wave is sampled at 2×2 points per pixel (amplitude
+        cos(πf/2) per axis; above 0.5/px it aliases to f − round(f)), blurred (at the
+        aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²));
+        ``phase`` (4I(1 − I) of the data) sets sin² 2πN. Returns (G, ∂G/∂fx, ∂G/∂fy).
+        """
+        sx, cx1 = np.sin(np.pi * fx), np.cos(np.pi * fx)
+        sy, cy1 = np.sin(np.pi * fy), np.cos(np.pi * fy)
+        cx, cy = 0.5 * (1.0 + cx1), 0.5 * (1.0 + cy1)  # cos²(πf/2)
+        s2x, s2y = 2.0 * sx * cx1, 2.0 * sy * cy1  # sin 2πf
+        qx, qy = s2x * s2x, s2y * s2y
+        ax, ay = fx - np.round(fx), fy - np.round(fy)
+        k = 4.0 * np.pi**2 * self.blur_px**2
+        e0 = 0.125 * np.exp(-k * (ax * ax + ay * ay))  # 0.5π²/(4π²) = 1/8
+        q = qx + qy
+        e = e0 * cx * cy
+        g = e * q
+        # d cos²(πf/2)/df = −(π/2) sin πf; sin 4πf = 2 sin 2πf cos 2πf
+        gx = e0 * cy * (-0.5 * np.pi * sx * q) + e * (4 * np.pi * s2x * (cx1 * cx1 - sx * sx)
+                                                     - 2 * k * ax * q)
+        gy = e0 * cx * (-0.5 * np.pi * sy * q) + e * (4 * np.pi * s2y * (cy1 * cy1 - sy * sy)
+                                                     - 2 * k * ay * q)
+        # At the pixel's phase: G = ¼ q (A² − 1 + 4I(1 − I)) = 2g + ¼ q (4I(1 − I) − 1).
+        u = 0.25 * (self.phase - 1.0)
+        return (2 * g + u * q, 2 * gx + u * 4 * np.pi * s2x * (cx1 * cx1 - sx * sx),
+                2 * gy + u * 4 * np.pi * s2y * (cy1 * cy1 - sy * sy))
+
+    def line_cost(self, theta, direction, steps):
+        """Misfit Σr² at θ + t·direction (N) for each t of ``steps`` (two basis products)."""
+        base = (self._flat @ theta).reshape(6, 1, -1)
+        slope = (self._flat @ direction).reshape(6, 1, -1)
+        a, b, ax, ay, bx, by = base + np.asarray(steps, float)[None, :, None] * slope
+        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
+        fx = (a * ax + 4.0 * b * bx) / (n * self.fringe_value)
+        fy = (a * ay + 4.0 * b * by) / (n * self.fringe_value)
+        phase, self.phase = self.phase, self.phase[None, :]
+        try:
+            power = self._power(fx, fy)[0]
+        finally:
+            self.phase = phase
+        return ((power - self.data[None, :]) ** 2).sum(axis=1)
+
+    def __call__(self, theta, jac=True):
+        """(residual, Jacobian) of the modelled minus the measured squared gradient at θ (N)."""
+        a, b, ax, ay, bx, by = (self._flat @ theta).reshape(6, -1)
+        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
+        gx, gy = (a * ax + 4.0 * b * bx) / n, (a * ay + 4.0 * b * by) / n
+        fx, fy = gx / self.fringe_value, gy / self.fringe_value
+        power, px, py = self._power(fx, fy)
+        r = power - self.data
+        if not jac:
+            return r, None
+        # ∂G/∂θ = (px ∂gx + py ∂gy)/f_σ with ∂g = (∂(a a' + 4 b b') − g ∂n)/n, ∂n = (a A + 4 b B)/n,
+        # collected as one weighted sum of the six bases.
+        s = (px * gx + py * gy) / n
+        scale = 1.0 / (n * self.fringe_value)
+        coef = np.stack((px * ax + py * ay - s * a, 4.0 * (px * bx + py * by - s * b),
+                         px * a, py * a, 4.0 * px * b, 4.0 * py * b)) * scale
+        return r, np.einsum("kn,knm->nm", coef, self._stack, optimize=False)
+
+
+def balanced_start(theta, beta, mu, frictionless) -> np.ndarray:
+    """The load nearest to θ (N) that balances force and torque, projected onto the cone."""
+    bal = balance_matrix(beta, frictionless)
+    theta = theta - bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
+    return project_cone(theta, mu, frictionless)
+
+
+def start_scales(opts) -> np.ndarray:
+    """Loads (fringes at the diameter) of the scans: ``start_levels`` over ``start_fringes``."""
+    return np.geomspace(opts.start_fringes[0], opts.start_fringes[1], opts.start_levels)
+
+
+def fit_map(gmap: GradientMap, theta, scene, opts, frictionless) -> LMResult:
+    """The gradient map's LM fit from θ (N): ``opts.start_iter`` iterations, ``start_ftol``."""
+    return levenberg_marquardt(gmap, theta, scene.friction, frictionless,
+                               min(opts.max_iter, opts.start_iter), opts.start_ftol)
+
+
+def uniform_scan(gmap: GradientMap, beta, f_1, opts, d=1):
+    """Uniform normal loads s·f_1 at the local minima of the map's misfit, best first.
+
+    Parameters
+    ----------
+    gmap : GradientMap
+        The map (in f_n alone for ``d`` = 1).
+    beta : numpy.ndarray
+        Contact angles (rad).
+    f_1 : float
+        Force of one fringe at the grain's diameter (N).
+    opts : SolveOptions
+        s spans ``start_fringes`` in ``start_levels`` geometric steps.
+    d : int
+        Unknowns per contact of the map (2: f_t = 0 in the scan).
+
+    Returns
+    -------
+    list of (bool, numpy.ndarray)
+        (interior, f_n in N) per minimum; interior is False for the lowest s. The
+        scan costs one basis product (the map's frequencies scale with s).
+    """
+    unit = np.zeros(beta.size * d)
+    unit[0::d] = f_1
+    scales = start_scales(opts)
+    cost = gmap.line_cost(np.zeros_like(unit), unit, scales)
+    minima = np.r_[True, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
+    return [(i > 0, unit[0::d] * scales[i])
+            for i in sorted(np.flatnonzero(minima), key=lambda i: cost[i])]
+
+
+def gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
+    """The gradient map of a grain and the start it gives.
+
+    :class:`GradientMap` is first fitted in f_n alone (f_t = 0: the map is weak in
+    the tangential loads, and a poor f_t, once balanced, drags f_n away) by LM
+    (:func:`fit_map`) from the ``opts.start_keep`` best uniform loads of
+    :func:`uniform_scan` (and its best interior one, if none of those is), the lowest
+    misfit kept; then, for a frictional scene, the map in (f_n, f_t) from there. A
+    map with too few pixels gives a uniform 1-fringe load.
+
+    Parameters
+    ----------
+    patch, cx, cy, r_px, beta, scene, opts, levels, frictionless
+        As for :class:`GradientMap`.
+
+    Returns
+    -------
+    gmap : GradientMap
+        The map (for the rescue).
+    theta : numpy.ndarray
+        The start (N), not yet balanced.
+    """
+    f_1 = one_fringe_force(r_px, scene)
+    gmap = GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
+    if gmap.data.size <= gmap.m:
+        f_n = np.full(beta.size, f_1)
+        return gmap, f_n if frictionless else pe.pack_forces(f_n, 0.0)
+    normal = gmap if frictionless else gmap.normal()
+    scan = uniform_scan(normal, beta, f_1, opts)
+    keep = scan[: max(opts.start_keep, 1)]
+    if not any(inner for inner, _ in keep):  # the lowest load alone: blur also
+        keep += [m for m in scan if m[0]][:1]  # flattens a stiff grain's map
+    f_n = min((fit_map(normal, s, scene, opts, True) for _, s in keep),
+              key=lambda run: run.cost).p
+    if frictionless:
+        return gmap, f_n
+    return gmap, fit_map(gmap, pe.pack_forces(f_n, 0.0), scene, opts, False).p
+
+
+def _sweep(gmap, theta, beta, f_1, scales, d, rounds):
+    """``rounds`` Gauss–Seidel sweeps of one-contact scans of the map from θ (N).
+
+    Each contact's f_n runs over ``scales``·f_1 with its f_t/f_n kept and the others
+    held; the map's misfit along such a line costs two basis products.
+    """
+    theta = theta.copy()
+    for _ in range(rounds):
+        for c in range(beta.size):
+            unit = np.zeros_like(theta)
+            unit[c * d] = f_1
+            if d == 2 and theta[c * d] > 0:
+                unit[c * d + 1] = f_1 * theta[c * d + 1] / theta[c * d]
+            rest = theta.copy()
+            rest[c * d:(c + 1) * d] = 0.0
+            theta = rest + unit * scales[np.argmin(gmap.line_cost(rest, unit, scales))]
+    return theta
+
+
+def rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
+    """Starts θ (N) for a grain whose first fit failed: other minima of the gradient map.
+
+    From the map's first fit ``first`` and from the best interior minima of
+    :func:`uniform_scan`, ``opts.rescue_rounds`` Gauss–Seidel sweeps of global
+    one-contact scans (:func:`_sweep`), then the map refitted by LM as in
+    :func:`gradient_start`; then ``opts.rescue_rounds`` rounds in which each
+    contact's load of the best minimum so far is scaled by each of
+    :data:`RESCUE_FACTORS` in turn and the map refitted. A weak contact beside a
+    strong one, or a grain past ~6 fringes where the map aliases and blur erases the
+    gradient, sits in such a second minimum.
+
+    Yields
+    ------
+    list of numpy.ndarray
+        After the sweeps and again after the rescalings, the ``opts.rescue_keep``
+        lowest distinct minima not yet handed out (:data:`DISTINCT_FRINGES` apart,
+        and from ``first``), balanced: the caller stops once one fits.
+    """
+    d = 1 if frictionless else 2
+    f_1 = one_fringe_force(r_px, scene)
+    scales = start_scales(opts)
+    uniform = [f_n if frictionless else pe.pack_forces(f_n, 0.0)
+               for inner, f_n in uniform_scan(gmap, beta, f_1, opts, d) if inner]
+    found = [fit_map(gmap, _sweep(gmap, theta, beta, f_1, scales, d, opts.rescue_rounds),
+                     scene, opts, frictionless)
+             for theta in (first, *uniform[: opts.rescue_keep - 1])]
+    tried = [first]
+
+    def best_new():
+        keep = []
+        for run in sorted(found, key=lambda run: run.cost):
+            if all(np.abs(run.p - q).max() > DISTINCT_FRINGES * f_1 for q in tried + keep):
+                keep.append(run.p)
+            if len(keep) == opts.rescue_keep:
+                break
+        tried.extend(keep)
+        return [balanced_start(p, beta, scene.friction, frictionless) for p in keep]
+
+    yield best_new()
+    for _ in range(opts.rescue_rounds):
+        base = min(found, key=lambda run: run.cost).p
+        for c in range(beta.size):
+            for factor in RESCUE_FACTORS:
+                trial = base.copy()
+                trial[c * d:(c + 1) * d] *= factor
+                found.append(fit_map(gmap, trial, scene, opts, frictionless))
+    yield best_new()
+
+
+def scale_scan(model, data, theta, levels, opts):
+    """Starts along the ray s·θ, s within ±25 %: local minima of the misfit away from s = 1.
+
+    Parameters
+    ----------
+    model : GrainModel
+        The (pixel-centre) model.
+    data : numpy.ndarray
+        Image values at its fitted pixels (fractions of full scale).
+    theta : numpy.ndarray
+        The ray's direction, the first start (N).
+    levels : tuple of float
+        (gain, background).
+    opts : SolveOptions
+        ``4·scan // 3 + 1`` scales over :data:`SCALE_SCAN_RANGE`.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        s·θ at the minima, lowest misfit first.
+    """
+    gain, background = levels
+    scales = np.geomspace(*SCALE_SCAN_RANGE, 4 * opts.scan // 3 + 1)
+    light = model.light_many(theta[:, None] * scales[None, :])
+    cost = ((background + gain * light - data[:, None]) ** 2).sum(axis=0)
+    inner = np.r_[True, cost[1:] <= cost[:-1]] & np.r_[cost[:-1] <= cost[1:], True]
+    inner &= np.abs(np.log(scales)) > SCALE_SCAN_SELF
+    return [theta * scales[i] for i in sorted(np.flatnonzero(inner), key=lambda i: cost[i])]
