@@ -65,6 +65,28 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from photoforce.calibrate import calibrate_series, read_loads
+    from photoforce.io import write_csv, write_json
+
+    folder = Path(args.folder)
+    scene = load_scene(Path(args.scene) if args.scene else folder / "scene.toml")
+    loads = read_loads(Path(args.loads) if args.loads else folder / "loads.csv")
+    paths = [folder / name for name in loads["file"]]
+    table, numbers = calibrate_series(paths, loads["load_N"].to_numpy(), scene,
+                                      axis=np.radians(args.axis_deg))
+    out = Path(args.out)
+    write_csv(out / "calibration.csv", table)
+    write_json(out / "calibration.json", {"folder": display(folder), **numbers})
+    print(f"{numbers['used']} of {numbers['images']} image(s): fitted/applied = "
+          f"{numbers['slope']:.4g} (R² {numbers['r2']:.4f}, scatter {numbers['scatter']:.1%}); "
+          f"fringe value {numbers['fringe_value']:.4g} N/m (scene: "
+          f"{numbers['nominal_fringe_value']:.4g}); wrote {out}/calibration.csv, .json")
+    return 0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from photoforce.packing import run_simulation_config
 
@@ -75,6 +97,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _correlate(args: argparse.Namespace) -> int:
     from photoforce import states
+    from photoforce.errors import InputError
     from photoforce.windows import parse_region
 
     frames, labels, friction, scale = states.load_solved(
@@ -88,9 +111,9 @@ def _correlate(args: argparse.Namespace) -> int:
         frames, labels, friction=friction, select=args.frames, states=args.states, qc=qc,
         c=args.c, region=region, region_kind=kind, geometry=args.geometry, taper=args.taper,
         profile=args.profile, fit_qd=args.fit_qd, bootstrap=args.bootstrap,
-        max_imbalance=args.max_imbalance)
+        boundary_imbalance=args.boundary_imbalance)
     if not results:
-        raise ValueError(f"{args.input}: no frame left to correlate; " + "; ".join(
+        raise InputError(f"{args.input}: no frame left to correlate; " + "; ".join(
             f"frame {r.frame}: {r.reason or r.status}" for r in table.itertuples()))
     states.write_results(args.out, results, table, source=str(args.input), plot=args.plot)
     for row in table[table["status"] == "excluded"].itertuples():
@@ -158,6 +181,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.set_defaults(handler=_report)
 
+    cal = sub.add_parser(
+        "calibrate", help="fringe value from a disk squeezed diametrically at known loads")
+    cal.add_argument("folder", help="folder of calibration images (and its scene.toml)")
+    cal.add_argument("--loads", help="CSV with columns file, load_N (default: FOLDER/loads.csv)")
+    cal.add_argument("--scene", help="scene config (default: FOLDER/scene.toml)")
+    cal.add_argument("--axis-deg", type=float, default=90.0,
+                     help="load axis, degrees from +x towards +y (y down): 90 = vertical press")
+    cal.add_argument("--out", required=True, help="output folder")
+    cal.set_defaults(handler=_calibrate)
+
     sim = sub.add_parser("simulate", help="make a jammed packing from a simulation config")
     sim.add_argument("config", help="simulation TOML (see pipelines/simulate.toml)")
     sim.add_argument("--out", required=True, help="output folder")
@@ -199,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="leave out grains flagged by QC: nonpositive,coulomb,imbalance")
     cor.add_argument("--max-imbalance", type=float, default=0.5,
                      help="net-force outlier: |Σf|/Σ|f_n| above this (default 0.5)")
+    cor.add_argument("--boundary-imbalance", type=float, default=0.2,
+                     help="leave out grains within a diameter of the region's boundary whose "
+                     "|Σf|/Σ|f_n| exceeds this: their wall forces are unknown (default 0.2)")
     cor.add_argument("--max-flagged", type=float, default=0.25,
                      help="a frame with more flagged grains than this share fails QC (0.25)")
     cor.add_argument("--bootstrap", type=int, default=200,
