@@ -186,9 +186,11 @@ def frame_stress(grain_table: pd.DataFrame, *, exclude_rattlers: bool = False) -
         sxy = 0.5 * (g["sxy"].sum() + g["syx"].sum())
         s1, s2, angle = _principal(sxx, sxy, syy)
         n = len(g)
-        row = {"n_grains": n, "sxx": sxx, "sxy": sxy, "syy": syy, "gamma": sxx + syy,
-               "tau": s1 - s2, "gamma_per_grain": (sxx + syy) / n,
-               "tau_per_grain": (s1 - s2) / n, "tau_over_gamma": (s1 - s2) / (sxx + syy),
+        gamma = sxx + syy
+        row = {"n_grains": n, "sxx": sxx, "sxy": sxy, "syy": syy, "gamma": gamma,
+               "tau": s1 - s2, "gamma_per_grain": gamma / n,
+               "tau_per_grain": (s1 - s2) / n,
+               "tau_over_gamma": (s1 - s2) / gamma if gamma != 0 else float("nan"),
                "angle": angle}
         if keys:
             row = {"frame": key[0], **row}
