@@ -38,7 +38,7 @@ import pandas as pd
 from photoforce import photoelastic as pe
 from photoforce.camera import Camera, gaussian_blur
 from photoforce.config import Scene
-from photoforce.synth import SyntheticFrame, pixel_columns
+from photoforce.synth import SyntheticFrame, draw_walls, pixel_columns
 from photoforce.tables import check_contacts, check_grains
 
 SUBSAMPLES = 5  # per pixel side: finer than the solver's 2×2 on purpose
@@ -127,11 +127,13 @@ def render_mismatch(
     effects: Effects,
     camera: Camera | None = None,
     seed: int = 0,
+    walls_px: dict[str, float] | None = None,
 ) -> SyntheticFrame:
     """Render and expose a scene with ``effects``; deterministic for a seed.
 
     ``grains``/``contacts``: the truth tables (m, N); ``camera``: levels, blur
     (its ``blur_px`` is the PSF's standard deviation), noise; always 8-bit.
+    ``walls_px``: wall faces drawn into the particle image (as synth draws them).
     """
     check_grains(grains, "render_mismatch grains")
     check_contacts(contacts, grains, "render_mismatch contacts")
@@ -189,6 +191,8 @@ def render_mismatch(
         rim = 1 - RIM_DARK * np.exp(-np.clip(r_px - dist, 0, None) / RIM_DARK_PX)
         window = particle[r0:r1, c0:c1]
         np.maximum(window, coverage * rim, out=window)
+    if walls_px:
+        draw_walls(particle, walls_px)
     if effects.illumination:
         fringe *= 1.0 + effects.illumination * (np.arange(w) - w / 2)[None, :] / w
     blurred = _psf(fringe, camera.blur_px, effects.psf)
@@ -203,7 +207,8 @@ def render_mismatch(
     if effects.jpeg is not None:
         counts = _jpeg(counts, effects.jpeg)
     return SyntheticFrame(fringe=counts, particle=particle_counts, grains=grains,
-                          contacts=contacts.copy(), camera=camera)
+                          contacts=contacts.copy(), camera=camera,
+                          walls_px=dict(walls_px or {}))
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:

@@ -128,11 +128,11 @@ def render_light(
         touched = coverage > 0
         fringe[r0:r1, c0:c1][touched] = pixel[touched]
     if walls_px:
-        _draw_walls(particle, walls_px)
+        draw_walls(particle, walls_px)
     return fringe, particle
 
 
-def _draw_walls(particle: np.ndarray, walls_px: dict[str, float]) -> None:
+def draw_walls(particle: np.ndarray, walls_px: dict[str, float]) -> None:
     """Bright bars of WALL_THICKNESS_PX behind each wall's inner face, anti-aliased."""
     h, w = particle.shape
     cols, rows = np.arange(w), np.arange(h)

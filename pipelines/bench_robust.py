@@ -1,0 +1,113 @@
+"""Robustness sweep: force error, recall and flags at the edges of the operating range.
+
+    python pipelines/bench_robust.py [--grains 60] [--out out/bench_robust.json]
+
+Walled jammed packings rendered by the independent renderer
+(``photoforce.mismatch``, 5×5 sub-pixel sampling, no other departure) and reduced
+from the image (:func:`photoforce.reduce_frame`: detection, contacts, forces),
+sweeping one axis at a time from a middle case (r = 30 px, 1.5 fringes mean,
+μ = 0.5, read noise 0.002):
+
+- read noise σ of full scale: 0 … 0.12;
+- mean fringe order: 0.5 … 20, frictionless and μ = 0.5;
+- small-disk radius: 12 … 80 px.
+
+Per case: disk recall (detected disks matched to true ones), the share of
+loaded true contacts (above 0.1 of the median load) that are solved, median
+and p95 vector force error over those, the share of grains flagged, and
+**wrong unflagged**: solved loaded contacts whose force is off by more than 5 %
+(a cliff shows as a jump; a trusted wrong force must not happen anywhere).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from photoforce import truth
+from photoforce.api import reduce_frame
+from photoforce.camera import Camera
+from photoforce.config import Scene, SizeClass
+from photoforce.errors import InputError
+from photoforce.io import frame_from_arrays, write_json
+from photoforce.mismatch import Effects, render_mismatch
+from photoforce.packing import jammed_packing, packing_to_scene
+
+MPP, FS = 1e-4, 200.0
+MIDDLE = {"noise": 0.002, "fringes": 1.5, "friction": 0.5, "radius": 30.0}
+AXES = {
+    "noise": [0.0, 0.01, 0.02, 0.04, 0.08, 0.12],
+    "fringes": [0.5, 1.5, 4.0, 8.0, 12.0, 20.0],
+    "radius": [12.0, 20.0, 30.0, 50.0, 80.0],
+}
+WRONG = 0.05  # a solved force off by more than this is a wrong force
+
+
+def case(n_grains: int, noise: float, fringes: float, friction: float, radius: float,
+         seed: int) -> dict:
+    """Render and reduce one frame; its row of the table."""
+    packing = jammed_packing(n_grains, 1e-3, friction=friction, walls=True, seed=seed)
+    grains, contacts, info = packing_to_scene(packing, radius_px_small=radius,
+                                              meters_per_pixel=MPP, fringe_value=FS,
+                                              mean_fringes=fringes)
+    camera = Camera(photons=None if noise == 0 else 4000.0, read_noise=noise, blur_px=0.7)
+    scene = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=friction, walls=True,
+                  blur_px=0.7,
+                  size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)))
+    frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                            Effects(), camera, seed=seed, walls_px=info["walls_px"])
+    row = {"noise": noise, "fringes": fringes, "friction": friction, "radius": radius}
+    start = time.perf_counter()
+    try:
+        result = reduce_frame(frame_from_arrays("sweep", frame.fringe, frame.particle), scene)
+    except InputError as exc:
+        return {**row, "error": str(exc), "recall": 0.0}
+    row["seconds"] = time.perf_counter() - start
+    table = truth.compare_forces(result.grains, result.contacts, frame.grains, contacts)
+    loaded = table[table["load"] > 0.1]
+    errors = loaded.loc[loaded["solved"], "error"].to_numpy()
+    matched = truth.grain_match(result.grains, frame.grains)
+    return {**row,
+            "recall": len(set(matched.values())) / len(frame.grains),
+            "solved": float(loaded["solved"].mean()),
+            "median_error": float(np.median(errors)) if errors.size else float("nan"),
+            "p95_error": float(np.percentile(errors, 95)) if errors.size else float("nan"),
+            "flagged": float(result.grains["flag"].str.contains(
+                "poor_fit|not_converged|ill_conditioned").mean()),
+            "wrong_unflagged": int((errors > WRONG).sum())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grains", type=int, default=60)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("out/bench_robust.json"))
+    args = parser.parse_args()
+    rows = []
+    for axis, values in AXES.items():
+        for value in values:
+            frictions = (0.0, 0.5) if axis == "fringes" else (MIDDLE["friction"],)
+            for friction in frictions:
+                params = {**MIDDLE, axis: value, "friction": friction}
+                rows.append({"axis": axis, **case(args.grains, seed=args.seed, **params)})
+                r = rows[-1]
+                print(f"{axis:8s} noise {r['noise']:<6g} fringes {r['fringes']:<5g} "
+                      f"mu {r['friction']:<4g} r {r['radius']:<4g}: recall {r['recall']:.3f} "
+                      + (f"solved {r['solved']:.1%} median {r['median_error']:.2%} "
+                         f"p95 {r['p95_error']:.2%} flagged {r['flagged']:.1%} "
+                         f"wrong unflagged {r['wrong_unflagged']}" if "error" not in r else
+                         f"error: {r['error']}"), flush=True)
+    table = pd.DataFrame(rows)
+    print(f"\nwrong unflagged forces (> {WRONG:.0%}) in the whole sweep: "
+          f"{int(table['wrong_unflagged'].fillna(0).sum())}")
+    write_json(args.out, {"benchmark": "robustness sweep", "grains": args.grains,
+                          "rows": table.to_dict("records")})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
