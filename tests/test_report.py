@@ -20,6 +20,7 @@ from photoforce.cli import main
 from photoforce.config import PRESETS, Scene, SizeClass
 from photoforce.io import write_csv
 from photoforce.packing import jammed_packing, packing_to_scene
+from photoforce.quality import own_imbalance
 from photoforce.report import quality, write_report
 from photoforce.store import read_store, write_store
 from photoforce.synth import render_frame, write_frame
@@ -71,9 +72,10 @@ def test_quality_numbers_on_hand_made_tables():
         "solved": [True] * 4 + [False] * 2, "f_n": [1.0, 3.0, 1.0, 3.0, np.nan, np.nan],
         "f_n_fit": [2.0, 1.0, 1.0] + [np.nan] * 3, "f_t_fit": [0.0, 0.0, 0.0] + [np.nan] * 3,
         "flag": ["", "", "", "", "grain 4: x; grain 5: y", "grain 5: y; grain 4: x"]})
-    imbalance = quality.fit_imbalance(contacts)
+    imbalance = own_imbalance(pd.DataFrame({"id": [1, 2, 3, 4, 5]}), contacts)
     # grain 1: loads 2 and 1 from opposite sides, |Σ f| / Σ f_n = 1/3; grains 2, 3: one each
-    assert imbalance.index.tolist() == [1] and imbalance[1] == pytest.approx(1 / 3)
+    assert imbalance["id"].tolist() == [1]
+    assert imbalance["net_force"].iloc[0] == pytest.approx(1 / 3)
     assert sorted(quality.force_ratios(contacts)) == [0.5, 1.5]
     groups = quality.contact_flag_groups(contacts)
     assert groups.to_dict("records") == [{"reason": "grain: x; grain: y", "contacts": 1,

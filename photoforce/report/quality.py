@@ -30,7 +30,6 @@ import pandas as pd
 from photoforce.api import reduce_frame
 from photoforce.config import PRESETS, Scene
 from photoforce.contacts import background_noise
-from photoforce.tables import force_vectors
 from photoforce.truth import compare_forces
 
 log = logging.getLogger(__name__)
@@ -82,23 +81,6 @@ def residual_over_noise(grains: pd.DataFrame, noise: float) -> pd.Series:
     residual = pd.Series(grains["residual"].to_numpy(dtype=float), index=grains["id"])
     residual = residual[np.isfinite(residual)]
     return residual / noise if noise > 0 else residual.iloc[:0]
-
-
-def fit_imbalance(contacts: pd.DataFrame) -> pd.Series:
-    """|Σ f| / Σ f_n of each grain's own fit (``f_n_fit``, ``f_t_fit``), indexed by grain id.
-
-    Grains with at least two fitted valid contacts and Σ f_n > 0; dimensionless.
-    """
-    rows = valid_rows(contacts)
-    f_n, f_t = rows["f_n_fit"].to_numpy(dtype=float), rows["f_t_fit"].to_numpy(dtype=float)
-    rows = rows[np.isfinite(f_n) & np.isfinite(f_t)]
-    vectors = force_vectors(rows.assign(f_n=rows["f_n_fit"], f_t=rows["f_t_fit"]))
-    sums = pd.DataFrame({"i": rows["i"].to_numpy(), "fx": vectors[:, 0], "fy": vectors[:, 1],
-                         "f_n": rows["f_n_fit"].to_numpy(dtype=float)}).groupby("i").agg(
-        fx=("fx", "sum"), fy=("fy", "sum"), f_n=("f_n", "sum"), n=("f_n", "size"))
-    sums = sums[(sums["n"] >= 2) & (sums["f_n"] > 0)]
-    return pd.Series(np.hypot(sums["fx"], sums["fy"]) / sums["f_n"], index=sums.index,
-                     name="imbalance")
 
 
 def grain_flag_counts(grains: pd.DataFrame) -> pd.DataFrame:

@@ -14,6 +14,7 @@ import pandas as pd
 
 from photoforce.api import RIM_BAND_PX, fit_images
 from photoforce.config import Scene
+from photoforce.quality import own_imbalance, two_sided
 from photoforce.report import figures, quality
 from photoforce.report.data import FrameOutput, RunOutput
 from photoforce.report.page import esc, facts, figure, number, row, section, table
@@ -193,7 +194,8 @@ def frame_section(k: int, frame: FrameOutput, scene: Scene, figs: Figures) -> tu
     image = frame.image
     noise = quality.fringe_noise(image.fringe, grains) if image is not None else np.nan
     residuals = quality.residual_over_noise(grains, noise) if image is not None else None
-    imbalance = quality.fit_imbalance(contacts)
+    imbalance = own_imbalance(grains, contacts)["net_force"]
+    sides = two_sided(contacts)["disagreement"]
     ratios = quality.force_ratios(contacts)
     offset = grains["radius_offset_px"].iloc[0] if "radius_offset_px" in grains else np.nan
     items = [("images", ", ".join(str(p) for p in frame.sources) or "none named"),
@@ -208,7 +210,10 @@ def frame_section(k: int, frame: FrameOutput, scene: Scene, figs: Figures) -> tu
               f"{np.median(residuals):.3g}, {np.percentile(residuals, 90):.3g}"),
              ("own-fit imbalance |Σ f| / Σ f_n: median, p95",
               "–" if imbalance.empty else
-              f"{np.median(imbalance):.3g}, {np.percentile(imbalance, 95):.3g}")]
+              f"{np.median(imbalance):.3g}, {np.percentile(imbalance, 95):.3g}"),
+             ("two-sided disagreement of a contact's own fits: median, p95 (contacts)",
+              "–" if sides.empty else f"{np.median(sides):.3g}, "
+              f"{np.percentile(sides, 95):.3g} ({len(sides)})")]
     png = figs.draw(f"{frame.name}: force network", figures.force_network,
                     image.fringe if image is not None else None, grains, contacts,
                     frame.walls_px)
