@@ -29,11 +29,20 @@ Mapping to photoforce's tables (:mod:`photoforce.tables`):
   experimental data; pass −1 if your data says otherwise. Γ_i does not depend on
   it; τ_i and Σ_i do.
 
-Malformed rows raise :class:`~photoforce.tables.TableError` naming file and line.
+In an annular cell PeGS's edge flags −1/+1 mark the inner/outer wall; they still
+map to "left"/"right" here, so those wall rows' β is not radial. Their grains are
+``edge`` and never measured (:func:`photoforce.stress.stress_inputs`), so Γ_i and
+S(q) do not depend on it.
+
+Reading is vectorised (one pandas parse a file, array lookups): 20 frames of
+1800 grains take a fraction of a second. Malformed rows raise
+:class:`~photoforce.tables.TableError` naming file and line.
 """
 
 from __future__ import annotations
 
+import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -49,35 +58,88 @@ POSITION_FILES = ("particle_positions.txt", "centers_tracked.txt")
 ADJACENCY_FILE = "Adjacency_list.txt"
 
 
-def _read_rows(path: Path, ncols: int, integer_cols: tuple[int, ...]) -> tuple[np.ndarray, list]:
-    """Parse a headerless CSV of numbers; returns the (n, ncols) array and line numbers."""
+def _line_error(path: Path, number: int, line: str, ncols: int,
+                integer_cols: tuple[int, ...], sep: str | None) -> str | None:
+    """The one-line message for a malformed data line, or None when it is fine."""
+    fields = line.split(sep)
+    if len(fields) != ncols:
+        kind = "comma-separated " if sep == "," else ""
+        return f"{path}:{number}: expected {ncols} {kind}values, got {len(fields)}"
+    try:
+        values = [float(v) for v in fields]
+    except ValueError:
+        return f"{path}:{number}: not a number in {line.strip()!r}"
+    if not np.isfinite(values).all():
+        return f"{path}:{number}: non-finite value in {line.strip()!r}"
+    for c in integer_cols:
+        if values[c] != int(values[c]):
+            return (f"{path}:{number}: column {c + 1} must be an integer, "
+                    f"got {fields[c].strip()!r}")
+    return None
+
+
+def read_numbers(path: Path, ncols: int, integer_cols: tuple[int, ...] = (), *,
+                 sep: str | None = ",") -> tuple[np.ndarray, np.ndarray]:
+    """Parse a headerless table of numbers; returns the (n, ncols) array and line numbers.
+
+    Vectorised (pandas' C parser); a malformed line — wrong column count, not a
+    number, non-finite, a non-integer in ``integer_cols`` — is a one-line
+    :class:`~photoforce.tables.TableError` naming file and line. ``sep`` is a
+    character, or None for runs of whitespace.
+    """
     try:
         text = path.read_text()
     except OSError as exc:
         raise TableError(f"{path}: cannot read ({exc.strerror})") from None
-    rows, lines = [], []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        fields = line.split(",")
-        if len(fields) != ncols:
-            raise TableError(f"{path}:{number}: expected {ncols} comma-separated values, "
-                             f"got {len(fields)}")
-        try:
-            values = [float(v) for v in fields]
-        except ValueError:
-            raise TableError(f"{path}:{number}: not a number in {line.strip()!r}") from None
-        if not np.isfinite(values).all():
-            raise TableError(f"{path}:{number}: non-finite value in {line.strip()!r}")
-        for c in integer_cols:
-            if values[c] != int(values[c]):
-                raise TableError(f"{path}:{number}: column {c + 1} must be an integer, "
-                                 f"got {fields[c].strip()!r}")
-        rows.append(values)
-        lines.append(number)
-    if not rows:
+    except UnicodeDecodeError:
+        raise TableError(f"{path}: not a text file") from None
+    data = text.encode("utf-8", "surrogateescape")
+    raw = np.frombuffer(data, dtype=np.uint8)
+    ends = np.flatnonzero(raw == 10)
+    if len(raw) and raw[-1] != 10:
+        ends = np.append(ends, len(raw))
+    blank = np.zeros(len(ends), dtype=bool)
+    starts = np.r_[0, ends[:-1] + 1]
+    for match in re.finditer(rb"^[ \t\r]*$", data, re.M):
+        line = np.searchsorted(starts, match.start(), side="right") - 1
+        if 0 <= line < len(ends) and match.start() <= ends[line]:  # a line, not the end
+            blank[line] = True
+    numbers = np.flatnonzero(~blank) + 1
+    if not len(numbers):
         raise TableError(f"{path}: no data rows")
-    return np.array(rows), lines
+    if sep is None:
+        space = np.zeros(256, dtype=bool)
+        space[[9, 10, 13, 32]] = True
+        solid = ~space[raw]
+        marks = np.flatnonzero(solid & np.r_[True, ~solid[:-1]])  # first character of a field
+        counts = np.bincount(np.searchsorted(ends, marks), minlength=len(ends))[~blank]
+    else:
+        counts = np.bincount(np.searchsorted(ends, np.flatnonzero(raw == ord(sep))),
+                             minlength=len(ends))[~blank] + 1
+    values = None
+    if (counts == ncols).all():
+        try:
+            values = pd.read_csv(io.StringIO(text), header=None, names=range(ncols),
+                                 dtype=float, sep=r"\s+" if sep is None else sep,
+                                 engine="c").to_numpy()
+        except (ValueError, pd.errors.ParserError):
+            values = None
+    if values is not None and values.shape == (len(numbers), ncols):
+        bad = ~np.isfinite(values).all(axis=1)
+        for c in integer_cols:
+            bad |= values[:, c] != np.round(values[:, c])
+        if not bad.any():
+            return values, numbers
+        candidates = np.flatnonzero(bad)
+    else:
+        candidates = range(len(numbers))
+    lines = text.split("\n")
+    for k in candidates:
+        message = _line_error(path, int(numbers[k]), lines[numbers[k] - 1], ncols,
+                              integer_cols, sep)
+        if message:
+            raise TableError(message)
+    raise TableError(f"{path}: unreadable table")  # pandas refused lines that parse alone
 
 
 def find_pegs_files(directory: str | Path) -> tuple[Path, Path]:
@@ -113,12 +175,15 @@ def read_pegs(
     if tangential_sign not in (1.0, -1.0):
         raise ValueError(f"read_pegs: tangential_sign must be +1 or -1, got {tangential_sign}")
     positions, adjacency = Path(positions), Path(adjacency)
-    p, p_lines = _read_rows(positions, 6, (0, 1, 5))
-    for row, number in zip(p, p_lines, strict=True):
-        if row[4] <= 0:
-            raise TableError(f"{positions}:{number}: radius must be > 0, got {row[4]}")
-        if int(row[5]) not in (0, *EDGE_WALLS):
-            raise TableError(f"{positions}:{number}: edge flag must be -2..2, got {int(row[5])}")
+    p, p_lines = read_numbers(positions, 6, (0, 1, 5))
+    bad_radius = p[:, 4] <= 0
+    bad_edge = ~np.isin(p[:, 5].astype(int), (0, *EDGE_WALLS))
+    if (bad_radius | bad_edge).any():
+        k = int(np.flatnonzero(bad_radius | bad_edge)[0])
+        where = f"{positions}:{p_lines[k]}"
+        if bad_radius[k]:
+            raise TableError(f"{where}: radius must be > 0, got {p[k, 4]}")
+        raise TableError(f"{where}: edge flag must be -2..2, got {int(p[k, 5])}")
     grains = pd.DataFrame({
         "frame": p[:, 0].astype(int), "id": p[:, 1].astype(int),
         "x_px": p[:, 2], "y_px": p[:, 3], "r_px": p[:, 4],
@@ -133,43 +198,64 @@ def read_pegs(
         raise TableError(f"{positions}:{p_lines[k]}: particle {grains['id'].iloc[k]} appears "
                          f"twice in frame {grains['frame'].iloc[k]}")
 
-    a, a_lines = _read_rows(adjacency, 5, (0, 1, 2))
-    lookup = grains.set_index(["frame", "id"])
-    seen: dict[tuple, int] = {}
-    rows = []
-    for (frame, i, j, tangential, normal), number in zip(a, a_lines, strict=True):
-        frame, i, j = int(frame), int(i), int(j)
-        where = f"{adjacency}:{number}"
-        if (frame, i) not in lookup.index:
-            raise TableError(f"{where}: particle {i} is not in {positions.name} frame {frame}")
-        if (frame, i, j) in seen:
-            raise TableError(f"{where}: contact {i}-{j} repeats line {seen[frame, i, j]}")
-        seen[frame, i, j] = number
-        gi = lookup.loc[(frame, i)]
-        if j == WALL:
-            wall = EDGE_WALLS.get(int(gi["pegs_edge"]))
-            if wall is None:
-                raise TableError(f"{where}: wall contact on particle {i}, whose edge flag is 0 "
-                                 "(which wall is it?)")
-            beta, key = WALL_BETA[wall], (frame, i, WALL)
-        else:
-            if (frame, j) not in lookup.index:
-                raise TableError(f"{where}: particle {j} is not in {positions.name} "
-                                 f"frame {frame}")
-            if j == i:
-                raise TableError(f"{where}: particle {i} in contact with itself")
-            gj = lookup.loc[(frame, j)]
-            wall = ""
-            beta = float(np.arctan2(gj["y_px"] - gi["y_px"], gj["x_px"] - gi["x_px"]))
-            key = (frame, min(i, j), max(i, j))
-        rows.append((frame, key, i, j, wall, beta, normal, tangential_sign * tangential))
-    contacts = pd.DataFrame(rows, columns=["frame", "key", "i", "j", "wall", "beta", "f_n", "f_t"])
-    contacts.insert(1, "contact_id", pd.factorize(contacts.pop("key"))[0])
-    for frame, g in grains.groupby("frame"):
-        source = f"{positions} frame {frame}"
+    a, a_lines = read_numbers(adjacency, 5, (0, 1, 2))
+    frame, i, j = (a[:, c].astype(int) for c in (0, 1, 2))
+    lookup = pd.MultiIndex.from_arrays([grains["frame"], grains["id"]])
+    gi = lookup.get_indexer(pd.MultiIndex.from_arrays([frame, i]))
+    gj = lookup.get_indexer(pd.MultiIndex.from_arrays([frame, j]))
+    wall_row = j == WALL
+    edge = grains["pegs_edge"].to_numpy()[np.maximum(gi, 0)]
+    repeats = pd.DataFrame({"f": frame, "i": i, "j": j}).duplicated().to_numpy()
+
+    def first(k):  # the line where row k's contact first appeared
+        return a_lines[np.flatnonzero((frame == frame[k]) & (i == i[k]) & (j == j[k]))[0]]
+
+    problems = [  # (rows, message) in the order a reader meets them on one line
+        (gi < 0, lambda k: f"particle {i[k]} is not in {positions.name} frame {frame[k]}"),
+        (repeats, lambda k: f"contact {i[k]}-{j[k]} repeats line {first(k)}"),
+        (wall_row & (edge == 0), lambda k: f"wall contact on particle {i[k]}, whose edge flag "
+                                           "is 0 (which wall is it?)"),
+        (~wall_row & (gj < 0), lambda k: f"particle {j[k]} is not in {positions.name} "
+                                         f"frame {frame[k]}"),
+        (~wall_row & (j == i), lambda k: f"particle {i[k]} in contact with itself"),
+    ]
+    bad = np.logical_or.reduce([rows for rows, _ in problems])
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        message = next(text for rows, text in problems if rows[k])
+        raise TableError(f"{adjacency}:{a_lines[k]}: {message(k)}")
+    wall = np.where(wall_row, pd.Series(edge).map(EDGE_WALLS).fillna("").to_numpy(), "")
+    xy = grains[["x_px", "y_px"]].to_numpy()
+    contacts = directed_contacts(frame, i, j, wall, xy[gi], xy[np.maximum(gj, 0)],
+                                 a[:, 4], tangential_sign * a[:, 3])
+    for frame_number, g in grains.groupby("frame"):
+        source = f"{positions} frame {frame_number}"
         check_grains(g, source=source)
-        check_contacts(contacts[contacts["frame"] == frame], g, source=source)
+        check_contacts(contacts[contacts["frame"] == frame_number], g, source=source)
     return grains, contacts
+
+
+def directed_contacts(frame, i, j, wall, at_i, at_j, f_n, f_t) -> pd.DataFrame:
+    """A directed contact table from per-row arrays (photoforce's conventions).
+
+    ``at_i``, ``at_j``: (n, 2) centres of i and j (any unit; unused for wall rows);
+    ``wall``: "" or a wall name per row. β is the line of centres from i to j, for a
+    wall its outward normal (:data:`WALL_BETA`); both rows of a pair share
+    ``contact_id`` (numbered in order of first appearance).
+    """
+    frame, i, j = (np.asarray(v, dtype=int) for v in (frame, i, j))
+    wall = np.asarray(wall, dtype=object)
+    wall_row = j == WALL
+    delta = np.asarray(at_j, dtype=float) - np.asarray(at_i, dtype=float)
+    beta = np.arctan2(delta[:, 1], delta[:, 0])
+    beta[wall_row] = [WALL_BETA[w] for w in wall[wall_row]]
+    low = np.where(wall_row, i, np.minimum(i, j))
+    high = np.where(wall_row, WALL, np.maximum(i, j))
+    keys = pd.DataFrame({"frame": frame, "a": low, "b": high})
+    contact_id = keys.groupby(["frame", "a", "b"], sort=False).ngroup().to_numpy()
+    return pd.DataFrame({"frame": frame, "contact_id": contact_id, "i": i, "j": j,
+                         "wall": wall, "beta": beta, "f_n": np.asarray(f_n, dtype=float),
+                         "f_t": np.asarray(f_t, dtype=float)})
 
 
 def write_pegs(

@@ -21,10 +21,9 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
-from photoforce import correlation, io, outdir, stress, theory, track
+from photoforce import io, outdir, track
 from photoforce.api import reduce_frame, summary_row
 from photoforce.config import Scene
 from photoforce.errors import InputError
@@ -204,69 +203,3 @@ def read_run(out_dir: str | Path) -> list[tuple[pd.DataFrame, pd.DataFrame]]:
                          "(not a photoforce run output, or every frame failed)")
     tables = [read_store(p)[0] for p in stores]
     return [(t["grains"], t["contacts"]) for t in tables]
-
-
-def correlate_state(
-    frames: list[tuple[pd.DataFrame, pd.DataFrame]], *, friction: float, c: float = 2.0
-) -> tuple[dict[str, pd.DataFrame], dict]:
-    """S(q)K(γ) of frames of one state, each a (grains, contacts) pair with forces.
-
-    Grain stress comes from :func:`stress.grain_stress` on the grains whose stress is
-    measured (:func:`stress.stress_inputs`: every valid contact solved). The analysed window is
-    the open rectangle that the grain centres of every frame fill (Hann taper,
-    trusted q > 2π/L), in the principal frame of the summed Σ. Returns the tables
-    ``radial`` (S and S·K against qD) and ``cuts`` (along qx′ = 0 and qy′ = 0),
-    and a dict of the numbers: z of non-rattlers, z_iso, γ, τ/γ, K(γ), fitted ξ.
-    """
-    per_frame, whole = [], []
-    for grains, contacts in frames:
-        known, used = stress.stress_inputs(grains, contacts)
-        table = stress.grain_stress(grains.loc[known, ["id", "x", "y", "r"]], used)
-        per_frame.append(table)
-        whole.append(stress.frame_stress(table))
-    lo = np.max([[t["x"].min(), t["y"].min()] for t in per_frame], axis=0)
-    hi = np.min([[t["x"].max(), t["y"].max()] for t in per_frame], axis=0)
-    pad = np.mean([t["r"].mean() for t in per_frame])
-    window = (lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
-    sigma = sum(stress.stress_tensor(w.iloc[0]) for w in whole)
-    factor = correlation.to_principal(
-        correlation.average_frames(
-            [correlation.structure_factor(t, window=window) for t in per_frame]
-        ),
-        sigma,
-    )
-    z = stress.mean_contact_number(
-        pd.concat([g.assign(frame=k) for k, (g, _) in enumerate(frames)], ignore_index=True),
-        pd.concat(
-            [c.assign(frame=k)[np.isfinite(c["f_n"])] for k, (_, c) in enumerate(frames)],
-            ignore_index=True,
-        ),
-        min_contacts=3 if friction == 0 else 2,
-    )
-    z_iso = correlation.z_iso(friction)
-    k = float(correlation.k_factor(factor.gamma, z=z, z_iso=z_iso, c=c))
-    radial = correlation.radial_average(factor)
-    radial["sk"] = radial["s"] * k
-    cut = correlation.cuts(factor)
-    cut["sk"] = cut["s"] * k
-    qx, qy = np.meshgrid(factor.qx, factor.qy, indexing="ij")
-    trusted = factor.trusted()
-    q_grid, s_grid = np.hypot(qx, qy)[trusted], factor.s[trusted]
-    n_grains = sum(len(t) for t in per_frame)
-    trace = float(np.trace(sigma))
-    s1_minus_s2 = float(np.hypot(sigma[0, 0] - sigma[1, 1], 2 * sigma[0, 1]))
-    numbers = {
-        "frames": len(frames),
-        "grains_per_frame": n_grains / len(frames),
-        "window_m": window,
-        "z": z,
-        "z_iso": z_iso,
-        "c": c,
-        "gamma_per_grain": factor.gamma,
-        "tau_over_gamma": s1_minus_s2 / trace,
-        "K": k,
-        "principal_angle_rad": factor.angle,
-        "isotropic_fit_at_K_gamma": theory.fit_isotropic(q_grid, s_grid, k=k),
-        "isotropic_fit_free": theory.fit_isotropic(q_grid, s_grid),
-    }
-    return {"radial": radial, "cuts": cut}, numbers

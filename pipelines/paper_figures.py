@@ -3,23 +3,24 @@
     python pipelines/paper_figures.py [--config pipelines/paper_figures.toml] [--out DIR]
                                       [--n N] [--packings K] [--executor processes:2]
 
-Fig. 1  angle-averaged S(q)K(γ) against qD at two pressures, μ = 0 and μ > 0, with the
-        isotropic prediction 1/(1 + ξ²q²) (ξ fitted with K = K(γ) fixed).
+Fig. 1  angle-averaged S(q)K(γ) against qD (D: the small grain's diameter) at two
+        pressures, μ = 0 and μ > 0, with the isotropic prediction 1/(1 + ξ²q²) (ξ fitted
+        with K = K(γ) fixed, over qD < 2: below the structure peak).
 Fig. 2  S(q)K(γ) contours in the principal frame of Σ under pure shear, theory beside.
 Fig. 3  cuts along qx′ = 0 and qy′ = 0 with the pure-shear prediction; the small-q cut
         ratio against ((γ+τ)/(γ−τ))² and 1 + 4τ/γ.
 Fig. 4  ⟨δΓ(r)δΓ(0)⟩/⟨δΓ²⟩ against r/D along the two principal axes.
 
-Every figure is a PNG in the output folder; all numbers go to ``paper_figures.json``
-(atomic writes). Rattlers are left out of S(q) (their Γ = 0 is not part of the force
-network). The default config (N = 1024, 4 packings a state) runs in a few minutes on
+Every figure is a PNG in the output folder (panels from ``photoforce.correlation_plots``);
+all numbers go to ``paper_figures.json`` (atomic writes). c of K(γ) comes from the config
+(2.8 by default, the paper's). Rattlers are left out of S(q) (their Γ = 0 is not part of
+the force network). The default config (N = 1024, 4 packings a state) runs in a few minutes on
 a laptop; ``paper_figures_large.toml`` is the larger run.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 import time
 from pathlib import Path
@@ -27,12 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from photoforce import correlation as co
+from photoforce import correlation_plots as cp
 from photoforce import stress
 from photoforce import theory as th
 from photoforce.config import ConfigError, TableReader, load_toml
 from photoforce.executor import make_executor
-from photoforce.io import atomic_write_bytes, write_json
+from photoforce.io import write_json
 from photoforce.packing import PackingError, jammed_packing, shear_packing
+
+FIT_QD = 2.0  # theory fits over q_trust < q < FIT_QD / D: below the structure peak
 
 HERE = Path(__file__).resolve().parent
 
@@ -45,7 +49,7 @@ def read_config(path: Path) -> dict:
     shear = TableReader(doc.get("shear", {}), "shear", str(path))
     cfg = {
         "n": run.get("n", int, 1024), "packings": run.get("packings", int, 4),
-        "seed": run.get("seed", int, 0), "c": run.get("c", float, 2.0),
+        "seed": run.get("seed", int, 0), "c": run.get("c", float, co.C_DEFAULT),
         "out": run.get("out", str, "out/paper_figures"),
         "executor": run.get("executor", str, "serial"),
         "pressures": fig1.get("pressures", list, [1e-2, 1e-3]),
@@ -88,8 +92,8 @@ def _state(analyses: list[dict], c: float) -> dict:
     control, slightly rectangular), so ``factors`` are kept apart: Fig. 1 pools them
     point by point; the shear state averages them index by index (rtol 5 %).
     """
-    diameter = 2 * analyses[0]["grains"]["r"].mean()
-    shape = tuple(2 * int(np.ceil(length / diameter)) for length in analyses[0]["box"])
+    diameter = co.small_diameter(analyses[0]["grains"]["r"])
+    shape = co.default_shape(analyses[0]["box"], diameter)
     factors = [co.structure_factor(a["grains"], box=a["box"], shape=shape) for a in analyses]
     n = np.mean([len(a["grains"]) for a in analyses])
     sigma = np.mean([a["sigma"] for a in analyses], axis=0) / n
@@ -103,16 +107,18 @@ def _state(analyses: list[dict], c: float) -> dict:
             "pressure": float(np.mean([a["pressure"] for a in analyses]))}
 
 
-def _save(fig, path: Path) -> str:
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=130, bbox_inches="tight")
-    atomic_write_bytes(path, buffer.getvalue())
-    return str(path)
-
-
 def _grid_q(sf):
     qx, qy = sf.q_frame()
     return qx, qy, np.hypot(qx, qy)
+
+
+def _fit_isotropic(factors, k: float | None) -> dict:
+    """The isotropic fit over qD < FIT_QD of the trusted grid points of one state."""
+    q = np.concatenate([_grid_q(f)[2][f.trusted()] for f in factors])
+    s = np.concatenate([f.s[f.trusted()] for f in factors])
+    d = float(np.mean([f.diameter for f in factors]))
+    return th.fit_isotropic(q, s, k=k, q_range=(None, FIT_QD / d),
+                            modes_per_point=factors[0].modes_per_point())
 
 
 def figure1(states: dict, out: Path, plt) -> dict:
@@ -120,44 +126,30 @@ def figure1(states: dict, out: Path, plt) -> dict:
     numbers = {}
     for (pressure, friction), st in states.items():
         factors = st["factors"]
-        q = np.concatenate([np.hypot(*_grid_q(f)[:2])[f.trusted()] for f in factors])
-        s = np.concatenate([f.s[f.trusted()] for f in factors])
         d = float(np.mean([f.diameter for f in factors]))
-        fixed = th.fit_isotropic(q, s, k=st["k"])
-        free = th.fit_isotropic(q, s)
+        fixed = _fit_isotropic(factors, st["k"])
+        free = _fit_isotropic(factors, None)
         radial = co.radial_average(factors)
-        radial["s"] *= st["k"]
-        radial["s_err"] *= st["k"]
         label = f"Γ/A={pressure:g}, μ={friction:g}"
-        line, = ax.loglog(radial["qD"], radial["s"], "o", ms=3, label=label)
-        qd = np.geomspace(radial["qD"].min(), radial["qD"].max(), 100)
-        ax.loglog(qd, 1 / (1 + (fixed["xi"] * qd / d) ** 2), "-", color=line.get_color(), lw=1)
+        cp.radial_panel(ax, radial, k=st["k"], label=label, xi_over_d=fixed["xi"] / d)
         small = radial["qD"] < 1.0
         numbers[label] = {
             "pressure_target": pressure, "pressure": st["pressure"], "friction": friction,
             "z": st["z"], "z_iso": st["z_iso"], "gamma": st["gamma_per_grain"], "K": st["k"],
-            "xi_over_D_fixed_K": fixed["xi"] / d, "K_fit_over_K_gamma": free["k"] / st["k"],
-            "xi_over_D_free_K": free["xi"] / d,
-            "SK_mean_qD_below_1": float(np.average(radial["s"][small],
+            "xi_over_D_fixed_K": fixed["xi"] / d, "xi_over_D_fixed_K_err": fixed["xi_err"] / d,
+            "fit_status_fixed_K": fixed["status"], "K_fit_over_K_gamma": free["k"] / st["k"],
+            "K_fit_over_K_gamma_err": free["k_err"] / st["k"],
+            "xi_over_D_free_K": free["xi"] / d, "fit_q_range_qD": [fixed["q_range"][0] * d,
+                                                                   fixed["q_range"][1] * d],
+            "SK_mean_qD_below_1": float(np.average(radial["s"][small] * st["k"],
                                                    weights=radial["count"][small])),
-            "qD": radial["qD"].tolist(), "SK": radial["s"].tolist(),
-            "SK_err": radial["s_err"].tolist(), "frames": len(factors),
+            "qD": radial["qD"].tolist(), "SK": (radial["s"] * st["k"]).tolist(),
+            "SK_err": (radial["s_err"] * st["k"]).tolist(), "frames": len(factors),
         }
-    ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
-    ax.set_xlabel("qD  (D: mean grain diameter)")
-    ax.set_ylabel("S(q) K(γ)")
     ax.set_title(f"Fig. 1: angle-averaged S(q)K(γ), c = {next(iter(states.values()))['c']:g}\n"
-                 "lines: 1/(1+ξ²q²), ξ fitted at K = K(γ)", fontsize=9)
+                 f"lines: 1/(1+ξ²q²), ξ fitted at K = K(γ) over qD < {FIT_QD:g}", fontsize=9)
     ax.legend(fontsize=8)
-    return {"png": _save(fig, out / "fig1_SK_vs_qD.png"), "states": numbers}
-
-
-def _smooth(s):
-    """3×3 mean (display only), the q = 0 hole filled from its neighbours."""
-    from scipy.ndimage import uniform_filter
-
-    filled = np.where(np.isfinite(s), s, np.nanmean(s))
-    return uniform_filter(filled, size=3, mode="nearest")
+    return {"png": str(cp.save(fig, out / "fig1_SK_vs_qD.png")), "states": numbers}
 
 
 def figure2(st: dict, fit: dict, out: Path, plt) -> dict:
@@ -166,7 +158,7 @@ def figure2(st: dict, fit: dict, out: Path, plt) -> dict:
     d = sf.diameter
     theory = th.s_pure_shear(qx, qy, k=st["k"], gamma=st["gamma"], tau=st["tau"],
                              xi=fit["xi"], k_prime=fit["k_prime"]) * st["k"]
-    sim = _smooth(sf.s) * st["k"]
+    sim = cp.smooth_for_display(sf.s) * st["k"]
     lim = 2.0
     inside = (np.abs(qx * d) <= lim) & (np.abs(qy * d) <= lim) & np.isfinite(theory)
     span = max(np.nanmax(np.abs(theory[inside] - 1.0)), 0.05)
@@ -174,58 +166,48 @@ def figure2(st: dict, fit: dict, out: Path, plt) -> dict:
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.2), sharey=True)
     for ax, values, title in ((axes[0], sim, "simulation (3×3 smoothed)"),
                               (axes[1], theory, "pure-shear theory")):
-        cs = ax.contourf(qx * d, qy * d, values, levels=levels, extend="both", cmap="viridis")
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_aspect("equal")
+        cs = cp.contour_panel(ax, sf, values, levels=levels, lim=lim)
         ax.set_title(title, fontsize=9)
-        ax.set_xlabel("qx′D (x′: dilated principal axis)")
     axes[0].set_ylabel("qy′D (y′: compressed axis)")
     fig.colorbar(cs, ax=axes, label="S(q)K(γ)", shrink=0.85)
     fig.suptitle(f"Fig. 2: pure shear, τ/γ = {st['tau'] / st['gamma']:.3f}, "
                  f"x′ at {np.degrees(sf.angle):.1f}° from +x (towards +y, image frame)",
                  fontsize=9)
-    return {"png": _save(fig, out / "fig2_shear_contours.png")}
+    return {"png": str(cp.save(fig, out / "fig2_shear_contours.png"))}
 
 
 def figure3(st: dict, fit: dict, out: Path, plt) -> dict:
     sf = st["sf"]
     d = sf.diameter
     cut = co.cuts(sf)
-    step = min(np.diff(sf.qx[:2])[0], np.diff(sf.qy[:2])[0])
-    q_max = max(1.0 / d, 3.5 * step)  # small-q region: qD < 1, at least 3 bins a cut
+    q_max = max(1.0 / d, 3.5 * co.grid_step(sf))  # small-q region: qD < 1, at least 3 bins a cut
     ratio = th.small_q_cut_ratio(cut, q_max=q_max)
-    qx, qy, q = _grid_q(sf)
-    near = sf.trusted() & (q * d < 2.0)
-    grid = th.fit_pure_shear(qx[near], qy[near], sf.s[near], k=st["k"], gamma=st["gamma"],
-                             tau=st["tau"], fit_k_pm=True)
+    qx, qy, _ = _grid_q(sf)
+    ok = sf.trusted()
+    grid = th.fit_pure_shear(qx[ok], qy[ok], sf.s[ok], k=st["k"], gamma=st["gamma"],
+                             tau=st["tau"], fit_k_pm=True, q_range=(None, FIT_QD / d),
+                             modes_per_point=sf.modes_per_point())
+
+    def model(qx_, qy_):
+        return th.s_pure_shear(qx_, qy_, k=st["k"], gamma=st["gamma"], tau=st["tau"],
+                               xi=fit["xi"], k_prime=fit["k_prime"])
+
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    numbers = {}
-    for name, marker in (("qx=0", "o"), ("qy=0", "s")):
-        part = cut[cut["cut"] == name]
-        line, = ax.plot(part["qD"], part["s"] * st["k"], marker, ms=3,
-                        label=f"simulation, {name}′")
-        q = np.linspace(part["q"].min(), part["q"].max(), 100)
-        along = (0 * q, q) if name == "qx=0" else (q, 0 * q)
-        model = th.s_pure_shear(*along, k=st["k"], gamma=st["gamma"], tau=st["tau"],
-                                xi=fit["xi"], k_prime=fit["k_prime"])
-        ax.plot(q * d, model * st["k"], "-", color=line.get_color(), lw=1,
-                label=f"theory, {name}′")
-        numbers[name] = {"qD": part["qD"].tolist(), "SK": (part["s"] * st["k"]).tolist(),
-                         "SK_err": (part["s_err"] * st["k"]).tolist()}
-    ax.set_xlabel("qD  (cut width: one grid line)")
-    ax.set_ylabel("S(q) K(γ)")
+    cp.cuts_panel(ax, cut, k=st["k"], diameter=d, model=model)
+    numbers = {name: {"qD": part["qD"].tolist(), "SK": (part["s"] * st["k"]).tolist(),
+                      "SK_err": (part["s_err"] * st["k"]).tolist()}
+               for name, part in cut.groupby("cut")}
     expected = th.cut_ratio(st["gamma"], st["tau"])
     linear = th.cut_ratio_linear(st["gamma"], st["tau"])
     ax.set_title(f"Fig. 3: cuts; small-q S(qy′=0)/S(qx′=0): cuts {ratio['ratio']:.2f}, "
-                 f"grid fit (qD<2) {grid['ratio']:.2f}\n"
+                 f"grid fit (qD<{FIT_QD:g}) {grid['ratio']:.2f} ± {grid['ratio_err']:.2f}\n"
                  f"theory ((γ+τ)/(γ−τ))² = {expected:.3f}, 1+4τ/γ = {linear:.3f}", fontsize=9)
-    ax.legend(fontsize=8)
     numbers.update({"width": cut.attrs["width"], "width_D": cut.attrs["width"] * d,
                     "ratio_q_max_D": q_max * d, "ratio_measured": ratio["ratio"],
                     "ratio_grid_fit_qD_below_2": grid["ratio"],
+                    "ratio_grid_fit_err": grid["ratio_err"],
                     "ratio_theory": expected, "ratio_linear": linear})
-    return {"png": _save(fig, out / "fig3_cuts.png"), **numbers}
+    return {"png": str(cp.save(fig, out / "fig3_cuts.png")), **numbers}
 
 
 def figure4(analyses: list[dict], st: dict, out: Path, plt) -> dict:
@@ -233,17 +215,11 @@ def figure4(analyses: list[dict], st: dict, out: Path, plt) -> dict:
     table = co.real_space_correlation([a["grains"] for a in analyses],
                                       box=[a["box"] for a in analyses], angle=angle)
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    numbers = {}
-    for axis, marker, kind in (("x'", "o-", "dilated"), ("y'", "s-", "compressed")):
-        part = table[table["axis"] == axis]
-        ax.plot(part["rD"], part["c"], marker, ms=3, lw=0.8, label=f"along {axis} ({kind})")
-        numbers[axis] = {"rD": part["rD"].tolist(), "C": part["c"].tolist()}
-    ax.axhline(0, color="0.6", lw=0.8)
-    ax.set_xlabel("r/D  (strip width D, bins D/2)")
-    ax.set_ylabel("⟨δΓ(r)δΓ(0)⟩ / ⟨δΓ²⟩")
+    cp.real_space_panel(ax, table)
     ax.set_title("Fig. 4: real-space pressure correlation, pure shear", fontsize=9)
-    ax.legend(fontsize=8)
-    return {"png": _save(fig, out / "fig4_real_space.png"), **numbers}
+    numbers = {axis: {"rD": part["rD"].tolist(), "C": part["c"].tolist()}
+               for axis, part in table.groupby("axis")}
+    return {"png": str(cp.save(fig, out / "fig4_real_space.png")), **numbers}
 
 
 def main(argv=None) -> dict:
@@ -295,10 +271,12 @@ def main(argv=None) -> dict:
     st["sf"] = co.to_principal(co.average_frames(st["factors"], rtol=0.05), st["sigma"])
     qx, qy, q = _grid_q(st["sf"])
     mask = st["sf"].trusted()
+    stated = {"q_range": (None, FIT_QD / st["sf"].diameter),
+              "modes_per_point": st["sf"].modes_per_point()}
     fit = th.fit_pure_shear(qx[mask], qy[mask], st["sf"].s[mask], k=st["k"], gamma=st["gamma"],
-                            tau=st["tau"])
+                            tau=st["tau"], **stated)
     fit_kp = th.fit_pure_shear(qx[mask], qy[mask], st["sf"].s[mask], k=st["k"],
-                               gamma=st["gamma"], tau=st["tau"], fit_k_prime=True)
+                               gamma=st["gamma"], tau=st["tau"], fit_k_prime=True, **stated)
 
     result = {
         "config": {**cfg, "config_file": str(args.config)},
@@ -308,9 +286,13 @@ def main(argv=None) -> dict:
                         "tau_over_gamma": st["tau"] / st["gamma"], "K": st["k"],
                         "principal_angle_deg": float(np.degrees(st["sf"].angle)),
                         "xi_over_D": fit["xi"] / st["sf"].diameter,
+                        "xi_over_D_err": fit["xi_err"] / st["sf"].diameter,
+                        "fit_status": fit["status"], "fit_qD_max": FIT_QD,
                         "k_prime_default": fit["k_prime"],
                         "xi_over_D_with_k_prime": fit_kp["xi"] / st["sf"].diameter,
-                        "k_prime_fitted": fit_kp["k_prime"], "frames": st["sf"].n_frames},
+                        "k_prime_fitted": fit_kp["k_prime"],
+                        "k_prime_fit_status": fit_kp["status"],
+                        "k_prime_fit_message": fit_kp["message"], "frames": st["sf"].n_frames},
         "fig2": figure2(st, fit, out, plt),
         "fig3": figure3(st, fit, out, plt),
         "fig4": figure4(shear, st, out, plt),

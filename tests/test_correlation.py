@@ -6,6 +6,9 @@ import pandas as pd
 import pytest
 
 from photoforce import correlation as co
+from photoforce import known_fields as kf
+from photoforce import theory as th
+from photoforce import windows as wi
 
 
 def _lattice(n, spacing=1.0, values=None, seed=0):
@@ -186,3 +189,104 @@ def test_real_space_correlation_takes_one_box_per_frame():
     assert both.loc[both["r"] == 1, "count"].iloc[0] == 20 * 20 + 24 * 24  # unordered pairs
     with pytest.raises(ValueError, match="2 boxes for 1 frames"):
         co.real_space_correlation([a], box=[(20, 20), (24, 24)])
+
+
+# --- open regions: taper from the region's own boundary (photoforce.windows) ---------------
+
+def _spectrum(qx, qy):
+    return th.s_isotropic(np.hypot(qx, qy), k=1.0, xi=1.0)
+
+
+REGIONS = {"annulus": wi.annulus((0.0, 0.0), 16.0, 30.0),  # 14 D wide, as the issue's cell
+           "disk": wi.annulus((0.0, 0.0), 0.0, 24.0)}
+
+
+@pytest.fixture(scope="module")
+def fields():
+    """200 known-spectrum fields on the lattice sites (D = 1) inside each region."""
+    return {name: [g for _, g in kf.field_in_region(region, spacing=1.0, spectrum=_spectrum,
+                                                    seed=1, frames=200, mean=5.0,
+                                                    margin=6.0).groupby("frame")]
+            for name, region in REGIONS.items()}
+
+
+def _against_truth(sf, q_lo=0.5, q_hi=2.5, bin_width=0.25):
+    """Binned S over the binned true spectrum on the same trusted grid points, − 1."""
+    qx, qy = np.meshgrid(sf.qx, sf.qy, indexing="ij")
+    true = dataclasses.replace(sf, s=np.where(np.isfinite(sf.s), _spectrum(qx, qy), np.nan))
+    got, want = (co.radial_average(f, bin_width=bin_width) for f in (sf, true))
+    keep = (got["qD"] >= q_lo) & (got["qD"] <= q_hi)
+    return (got["s"] / want["s"] - 1)[keep].to_numpy()
+
+
+@pytest.mark.parametrize("name", list(REGIONS))
+def test_known_spectrum_in_a_region_comes_back_within_5_percent(fields, name):
+    region = REGIONS[name]
+    sf = co.average_frames([co.structure_factor(g, region=region) for g in fields[name]])
+    assert sf.q_trust == pytest.approx(2 * np.pi / region.width())
+    assert sf.diameter == pytest.approx(1.0)
+    error = _against_truth(sf)
+    assert len(error) >= 7 and np.abs(error).max() < 0.05, error
+    if name == "annulus":  # the bounding square's Hann taper is not good enough there
+        x0, y0, x1, y1 = region.bounds()
+        square = co.average_frames([co.structure_factor(g, window=(x0, y0, x1, y1))
+                                    for g in fields[name]])
+        assert _against_truth(square)[0] < -0.05
+
+
+def test_mode_counted_error_bars_match_the_scatter_between_frames(fields):
+    region = REGIONS["annulus"]
+    radial = [co.radial_average(co.structure_factor(g, region=region), bin_width=0.25)
+              for g in fields["annulus"]]
+    keep = ((radial[0]["qD"] >= 0.5) & (radial[0]["qD"] <= 2.5)).to_numpy()
+    scatter = np.std([r["s"] for r in radial], axis=0)[keep]
+    claimed = np.median([r["s_err"] for r in radial], axis=0)[keep]
+    # a taper correlates neighbouring modes: counting every ±q pair as one would claim
+    # errors ~1.3× too small here; counting the taper's mode fraction does not
+    assert np.all((scatter / claimed > 0.7) & (scatter / claimed < 1.15)), scatter / claimed
+    assert 0.3 < co.structure_factor(fields["annulus"][0], region=region).mode_fraction < 0.6
+
+
+def test_shuffled_gamma_gives_a_flat_sk(fields):
+    region, rng = REGIONS["annulus"], np.random.default_rng(3)
+    shuffled = [g.assign(gamma=rng.permutation(g["gamma"].to_numpy()))
+                for g in fields["annulus"][:40]]
+    sf = co.average_frames([co.structure_factor(g, region=region) for g in shuffled])
+    k = co.k_factor(sf.gamma, z=4.2, z_iso=4.0)
+    radial = co.radial_average(co.scaled(sf, z=4.2, z_iso=4.0), bin_width=0.25)
+    part = radial[(radial["qD"] >= 0.5) & (radial["qD"] <= 3.0)]
+    w = wi.taper(region, shuffled[0]["x"], shuffled[0]["y"], width=3.0)
+    g = shuffled[0]["gamma"].to_numpy()
+    variance = np.sum(w ** 2 * (g - np.sum(w * g) / np.sum(w)) ** 2) / np.sum(w ** 2)
+    assert np.abs(part["s"] / (k * variance) - 1).max() < 0.08
+    slope = np.polyfit(part["qD"], part["s"] / part["s"].mean(), 1)[0]
+    assert abs(slope) < 0.03
+
+
+def test_small_diameter_and_taper_weighted_gamma():
+    rng = np.random.default_rng(0)
+    bidisperse = np.where(rng.random(400) < 0.5, 0.5, 0.7) + rng.normal(0, 0.01, 400)
+    assert co.small_diameter(bidisperse) == pytest.approx(1.0, abs=0.01)
+    assert co.small_diameter(0.5 + rng.normal(0, 0.01, 400)) == pytest.approx(1.0, abs=0.01)
+    table = _lattice(40, seed=5)
+    table["gamma"] += 0.1 * table["x"]  # γ depends on where the weight is
+    region = wi.annulus((20.0, 20.0), 5.0, 18.0)
+    w = wi.taper(region, table["x"], table["y"], width=3.0)
+    sf = co.structure_factor(table, region=region, taper_width=3.0)
+    assert sf.gamma == pytest.approx(np.sum(w ** 2 * table["gamma"]) / np.sum(w ** 2))
+    assert sf.n_grains == np.count_nonzero(w)
+
+
+def test_real_space_correlation_in_local_polar_axes():
+    x, y = (a.ravel() for a in np.meshgrid(np.arange(-40.0, 41.0), np.arange(-40.0, 41.0)))
+    table = pd.DataFrame({"x": x, "y": y, "r": 0.5})
+    rho = np.hypot(x, y)
+    table["gamma"] = np.cos(2 * np.pi * rho / 8.0)  # rings: varies along ρ̂ only
+    ring = wi.annulus((0.0, 0.0), 24.0, 38.0)
+    c = co.real_space_correlation([table], region=ring, centre=(0.0, 0.0), r_max=4,
+                                  bin_width=1.0, width=0.5)
+    radial, azimuthal = (c[c["axis"] == a].set_index("r")["c"] for a in ("x'", "y'"))
+    assert radial.loc[4.0] < -0.9 and radial.loc[1.0] > 0.5  # half and an eighth of a period
+    assert azimuthal.loc[[1.0, 2.0, 4.0]].min() > 0.85  # along the rings: nearly constant
+    image = co.real_space_correlation([table], region=ring, r_max=4, bin_width=1.0, width=0.5)
+    assert image.set_index(["axis", "r"])["c"].loc[("x'", 4.0)] > -0.5  # x is radial only here

@@ -142,3 +142,19 @@ def test_missing_files_are_named(tmp_path):
     (tmp_path / "centers_tracked.txt").write_text(POSITIONS)
     with pytest.raises(TableError, match="Adjacency_list.txt not found"):
         pegs_format.find_pegs_files(tmp_path)
+
+
+def test_blank_lines_and_windows_line_ends_read_the_same(tmp_path):
+    plain = pegs_format.read_pegs(*_write(tmp_path), meters_per_pixel=MPP)
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    (odd / "particle_positions.txt").write_bytes(
+        ("\n  \n" + POSITIONS.replace("\n", "\r\n")).encode())
+    (odd / "Adjacency_list.txt").write_text(ADJACENCY.replace("1,2,3,0,0.4\n",
+                                                              "1,2,3,0,0.4\n\n\t\n"))
+    again = pegs_format.read_pegs(*pegs_format.find_pegs_files(odd), meters_per_pixel=MPP)
+    for a, b in zip(plain, again, strict=True):
+        pd.testing.assert_frame_equal(a, b)
+    (odd / "Adjacency_list.txt").write_text(ADJACENCY + "\n\n1,3,2,0.1\n")
+    with pytest.raises(TableError, match="Adjacency_list.txt:12: expected 5"):
+        pegs_format.read_pegs(*pegs_format.find_pegs_files(odd), meters_per_pixel=MPP)

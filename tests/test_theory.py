@@ -86,3 +86,50 @@ def test_fits_refuse_too_few_points():
                             gamma=1.0, diameter=1.0)
     with pytest.raises(ValueError, match="need at least 2"):
         th.small_q_cut_ratio(co.cuts(sf), q_max=5.0)
+
+
+def test_fits_over_a_stated_range_give_calibrated_errors():
+    k, xi, n = 2.0, 1.0, 64
+    spectrum = lambda qx, qy: th.s_isotropic(np.hypot(qx, qy), k=k, xi=xi)  # noqa: E731
+    fits = []
+    for seed in range(24):
+        sf = co.structure_factor(th.airy_field((n, n), spacing=1.0, spectrum=spectrum,
+                                               seed=seed, mean=5.0), box=(n, n), shape=(n, n))
+        qx, qy = sf.q_frame()
+        fits.append(th.fit_isotropic(np.hypot(qx, qy), sf.s, q_range=(None, 2.0),
+                                     modes_per_point=sf.modes_per_point()))
+    assert {f["status"] for f in fits} == {"ok"}
+    assert fits[0]["q_range"][1] <= 2.0 and fits[0]["n"] < n * n / 2
+    for name, true in (("k", k), ("xi", xi)):
+        values = np.array([f[name] for f in fits])
+        claimed = np.median([f[f"{name}_err"] for f in fits])
+        assert np.mean(values) == pytest.approx(true, abs=3 * claimed / np.sqrt(len(fits)) + 0.03)
+        assert 0.7 < np.std(values) / claimed < 1.4
+
+
+def test_a_fit_that_runs_into_a_bound_says_so():
+    rng = np.random.default_rng(2)
+    q = np.linspace(0.1, 2.0, 400)
+    # flat S above 1/K everywhere (K too large for these data): the fit can only
+    # shrink ξ towards 0 — the silent ξ = 7e-11 collapse, now stated
+    s = rng.exponential(1.2, q.size)
+    fit = th.fit_isotropic(q, s, k=1.0, q_range=(0.1, 2.0))
+    assert fit["status"] == "at_bound" and "ran into its lower bound" in fit["message"]
+    assert fit["bounds"]["xi"][0] == pytest.approx(0.05 / 2.0)  # 0.05 / q_max
+    assert fit["xi"] < 2 * fit["bounds"]["xi"][0]
+    sure = th.fit_isotropic(q, th.s_isotropic(q, k=1.0, xi=1.5), k=1.0)
+    assert sure["status"] == "ok" and sure["xi"] == pytest.approx(1.5, rel=1e-4)
+
+
+def test_cut_ratio_band_from_resampled_cuts():
+    q = 2 * np.pi * co.mode_numbers(32) / 32.0
+    qx, qy = np.meshgrid(q, q, indexing="ij")
+    s = th.s_pure_shear(qx, qy, k=1.0, gamma=GAMMA, tau=TAU, xi=0.5)
+    sf = co.StructureFactor(qx=q, qy=q, s=s, n_grains=1024, n_frames=1, gamma=GAMMA,
+                            diameter=1.0)
+    cut = co.cuts(sf)
+    rng = np.random.default_rng(0)
+    noisy = cut["s"].to_numpy() * rng.gamma(50, 1 / 50, (400, len(cut)))  # 2 % scatter
+    ratio = th.small_q_cut_ratio(cut, q_max=1.0, resampled=noisy)
+    assert ratio["ratio"] == pytest.approx(th.cut_ratio(GAMMA, TAU), rel=0.02)
+    assert 0.01 < ratio["ratio_err"] / ratio["ratio"] < 0.2
