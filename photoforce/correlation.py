@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
+from photoforce.errors import InputError
 from photoforce.windows import Region, taper, trusted_q
 
 _FINUFFT = None
@@ -89,7 +90,7 @@ def fourier_sum(
     lx, ly = (float(v) for v in lengths)
     mx, my = (int(v) for v in shape)
     if method not in ("auto", "nufft", "direct"):
-        raise ValueError(f"fourier_sum: method must be auto, nufft or direct, got {method!r}")
+        raise InputError(f"fourier_sum: method must be auto, nufft or direct, got {method!r}")
     lib = _finufft() if method in ("auto", "nufft") else None
     if method == "nufft" and lib is None:
         raise ImportError("fourier_sum: method='nufft' needs finufft "
@@ -205,13 +206,13 @@ def tapered_structure_factor(
     w = np.asarray(weights, dtype=float)
     x, y, values = (np.asarray(v, dtype=float) for v in (x, y, values))
     if len(values) < 2:
-        raise ValueError(f"structure_factor: {len(values)} grain(s) in the window, "
+        raise InputError(f"structure_factor: {len(values)} grain(s) in the window, "
                          "need at least 2")
     if not (np.isfinite(values).all() and np.isfinite(x).all() and np.isfinite(y).all()):
-        raise ValueError("structure_factor: non-finite x, y or value in the grain table")
+        raise InputError("structure_factor: non-finite x, y or value in the grain table")
     w2 = np.sum(w ** 2)
     if not w2 > 0:
-        raise ValueError(f"structure_factor: the taper gives all {len(w)} grains weight 0")
+        raise InputError(f"structure_factor: the taper gives all {len(w)} grains weight 0")
     lx, ly = (float(v) for v in lengths)
     base = np.sum(w * values) / np.sum(w) if background is None else (
         np.asarray(background, dtype=float))
@@ -278,11 +279,11 @@ def structure_factor(
         than 2 grains or non-finite values.
     """
     if sum(v is not None for v in (box, window, region)) != 1:
-        raise ValueError("structure_factor: give exactly one of box (periodic), window or "
+        raise InputError("structure_factor: give exactly one of box (periodic), window or "
                          "region (open)")
     missing = [col for col in ("x", "y", "r", value) if col not in grains.columns]
     if missing:
-        raise ValueError(f"structure_factor: grain table lacks column(s) {', '.join(missing)}")
+        raise InputError(f"structure_factor: grain table lacks column(s) {', '.join(missing)}")
     x, y = grains["x"].to_numpy(dtype=float), grains["y"].to_numpy(dtype=float)
     diameter = small_diameter(grains["r"].to_numpy(dtype=float))
     if box is not None:
@@ -293,7 +294,7 @@ def structure_factor(
     elif window is not None:
         x0, y0, x1, y1 = (float(v) for v in window)
         if not (x1 > x0 and y1 > y0):
-            raise ValueError(f"structure_factor: window {window} must have x1 > x0 and y1 > y0")
+            raise InputError(f"structure_factor: window {window} must have x1 > x0 and y1 > y0")
         lx, ly = x1 - x0, y1 - y0
         inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
         weight = np.sin(np.pi * (x - x0) / lx) ** 2 * np.sin(np.pi * (y - y0) / ly) ** 2
@@ -319,15 +320,15 @@ def average_frames(factors: Sequence[StructureFactor], *, rtol: float = 0.02) ->
     D and the mode fraction are averaged with the frames' weights (``n_frames``).
     """
     if not factors:
-        raise ValueError("average_frames: no frames given")
+        raise InputError("average_frames: no frames given")
     first = factors[0]
     for f in factors[1:]:
         if f.s.shape != first.s.shape:
-            raise ValueError(f"average_frames: q grid shapes differ ({f.s.shape} vs "
+            raise InputError(f"average_frames: q grid shapes differ ({f.s.shape} vs "
                              f"{first.s.shape})")
         for q, q0 in ((f.qx, first.qx), (f.qy, first.qy)):
             if np.ptp(q0) > 0 and abs(np.ptp(q) / np.ptp(q0) - 1) > rtol:
-                raise ValueError(f"average_frames: box sizes differ by more than rtol={rtol}")
+                raise InputError(f"average_frames: box sizes differ by more than rtol={rtol}")
     w = np.array([f.n_frames for f in factors], dtype=float)
 
     def mean(values):
@@ -486,7 +487,7 @@ def real_space_correlation(
     Columns: ``axis`` ("x'" or "y'"), ``r``, ``rD`` (= r/D), ``c``, ``count``.
     """
     if sum(v is not None for v in (box, window, region)) != 1:
-        raise ValueError("real_space_correlation: give exactly one of box, window or region")
+        raise InputError("real_space_correlation: give exactly one of box, window or region")
     d = small_diameter(np.concatenate([f["r"].to_numpy(dtype=float) for f in frames]))
     width, bin_width, r_max = width or d, bin_width or d / 2, r_max or 10 * d
     nbin = int(np.floor(r_max / bin_width + 0.5)) + 1
@@ -494,7 +495,7 @@ def real_space_correlation(
     var_sum, var_n = 0.0, 0
     boxes = [box] * len(frames) if box is None or np.ndim(box) == 1 else list(box)
     if len(boxes) != len(frames):
-        raise ValueError(f"real_space_correlation: {len(boxes)} boxes for {len(frames)} frames")
+        raise InputError(f"real_space_correlation: {len(boxes)} boxes for {len(frames)} frames")
     for table, box in zip(frames, boxes, strict=True):
         pos = table[["x", "y"]].to_numpy(dtype=float)
         g = table[value].to_numpy(dtype=float)
@@ -506,7 +507,7 @@ def real_space_correlation(
             inside = region.contains(pos[:, 0], pos[:, 1])
             pos, g = pos[inside], g[inside]
         if len(g) < 2:
-            raise ValueError(f"real_space_correlation: {len(g)} grain(s) in a frame, need >= 2")
+            raise InputError(f"real_space_correlation: {len(g)} grain(s) in a frame, need >= 2")
         dg = g - g.mean()
         var_sum, var_n = var_sum + np.sum(dg ** 2), var_n + len(dg)
         lengths = None if box is None else np.asarray(box, dtype=float)

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from photoforce.correlation import k_factor, z_iso
+from photoforce.errors import InputError
 from photoforce.tables import WALL
 from photoforce.theory import airy_field, s_isotropic
 from photoforce.windows import Region
@@ -68,7 +69,7 @@ def _ring_sites(n_grains: int, spacing: float, width: float):
     r_mid = n_grains * spacing ** 2 / (2 * np.pi * (width - spacing))
     r_in, r_out = r_mid - width / 2, r_mid + width / 2
     if r_in < 2 * spacing:
-        raise ValueError(f"annulus_tables: {n_grains} grains cannot fill a ring {width:g} wide "
+        raise InputError(f"annulus_tables: {n_grains} grains cannot fill a ring {width:g} wide "
                          "around a hole (use more grains or a narrower ring)")
     m = int(np.ceil(r_out / spacing)) + 1
     i, j = (a.ravel() for a in np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1),

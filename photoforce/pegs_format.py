@@ -48,6 +48,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from photoforce.errors import InputError
+
 from .io import atomic_write_text
 from .tables import WALL, TableError, check_contacts, check_grains
 
@@ -171,9 +173,9 @@ def read_pegs(
     See the module docstring for the sign conventions.
     """
     if not meters_per_pixel > 0:
-        raise ValueError(f"read_pegs: meters_per_pixel must be > 0, got {meters_per_pixel}")
+        raise InputError(f"read_pegs: meters_per_pixel must be > 0, got {meters_per_pixel}")
     if tangential_sign not in (1.0, -1.0):
-        raise ValueError(f"read_pegs: tangential_sign must be +1 or -1, got {tangential_sign}")
+        raise InputError(f"read_pegs: tangential_sign must be +1 or -1, got {tangential_sign}")
     positions, adjacency = Path(positions), Path(adjacency)
     p, p_lines = read_numbers(positions, 6, (0, 1, 5))
     bad_radius = p[:, 4] <= 0
@@ -275,18 +277,18 @@ def write_pegs(
     atomically; returns their paths.
     """
     if not meters_per_pixel > 0:
-        raise ValueError(f"write_pegs: meters_per_pixel must be > 0, got {meters_per_pixel}")
+        raise InputError(f"write_pegs: meters_per_pixel must be > 0, got {meters_per_pixel}")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     g = grains if "frame" in grains.columns else grains.assign(frame=1)
     c = contacts if "frame" in contacts.columns else contacts.assign(frame=1)
     if (g["id"] < 0).any():
-        raise ValueError("write_pegs: PeGS ids must be >= 0 (−1 marks a wall)")
+        raise InputError("write_pegs: PeGS ids must be >= 0 (−1 marks a wall)")
     walls = c[c["j"] == WALL]
     twice = walls.duplicated(["frame", "i"])
     if twice.any():
         row = walls[twice].iloc[0]
-        raise ValueError(f"write_pegs: grain {row['i']} has more than one wall contact in frame "
+        raise InputError(f"write_pegs: grain {row['i']} has more than one wall contact in frame "
                          f"{row['frame']}; PeGS stores one")
     edge = g["pegs_edge"].to_numpy() if "pegs_edge" in g.columns else np.zeros(len(g), int)
     wall_of = dict(zip(zip(walls["frame"], walls["i"], strict=True), walls["wall"], strict=True))

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from photoforce.errors import InputError
+
 from .io import natural_key
 from .pegs_format import directed_contacts, read_numbers
 from .tables import TableError, check_contacts, check_grains
@@ -113,9 +115,9 @@ def read_rigid_set(directory: str | Path, prefix: str, *, meters_per_pixel: floa
         (from the Abs matrix, NaN without it) or ``bond_flag`` (from bonds.txt).
     """
     if not meters_per_pixel > 0:
-        raise ValueError(f"read_rigid: meters_per_pixel must be > 0, got {meters_per_pixel}")
+        raise InputError(f"read_rigid: meters_per_pixel must be > 0, got {meters_per_pixel}")
     if tangential_sign not in (1.0, -1.0):
-        raise ValueError(f"read_rigid: tangential_sign must be +1 or -1, got {tangential_sign}")
+        raise InputError(f"read_rigid: tangential_sign must be +1 or -1, got {tangential_sign}")
     directory = Path(directory)
     particles = directory / f"{prefix}{PARTICLES}"
     ncols = _columns(particles)

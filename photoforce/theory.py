@@ -32,6 +32,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import minimize
 
+from photoforce.errors import InputError
+
 
 def s_isotropic(q, *, k: float, xi: float):
     """Isotropic prediction K⁻¹/(1 + ξ²q²); q in 1/length, ξ in length."""
@@ -49,7 +51,7 @@ def s_pure_shear(qx, qy, *, k: float, gamma: float, tau: float, xi: float,
     sqrt(K(γ+τ) K(γ−τ)).
     """
     if not 0 <= tau < gamma:
-        raise ValueError(f"s_pure_shear: need 0 <= tau < gamma, got tau={tau}, gamma={gamma}")
+        raise InputError(f"s_pure_shear: need 0 <= tau < gamma, got tau={tau}, gamma={gamma}")
     qx, qy = np.asarray(qx, dtype=float), np.asarray(qy, dtype=float)
     kp_ = k * (gamma / (gamma + tau)) ** 2 if k_plus is None else k_plus
     km_ = k * (gamma / (gamma - tau)) ** 2 if k_minus is None else k_minus
@@ -127,7 +129,7 @@ def _in_range(q_range, q: np.ndarray, *arrays):
     if hi is not None:
         ok &= q <= hi
     if ok.sum() < 3:
-        raise ValueError(f"theory fit: {int(ok.sum())} finite S(q) point(s) in the q range "
+        raise InputError(f"theory fit: {int(ok.sum())} finite S(q) point(s) in the q range "
                          f"{q_range}, need at least 3")
     return [a[ok] for a in (q, *arrays)]
 
@@ -248,7 +250,7 @@ def small_q_cut_ratio(cut_table: pd.DataFrame, *, q_max: float, resampled=None) 
         rows = ((cut_table["cut"] == name) & (cut_table["q"] <= q_max)
                 & np.isfinite(cut_table["s"]) & (cut_table["s"] > 0)).to_numpy()
         if rows.sum() < 2:
-            raise ValueError(f"small_q_cut_ratio: {int(rows.sum())} bin(s) on cut {name} with "
+            raise InputError(f"small_q_cut_ratio: {int(rows.sum())} bin(s) on cut {name} with "
                              f"q <= {q_max}, need at least 2")
         w = np.sqrt(cut_table["count"].to_numpy(dtype=float)[rows])
         q = cut_table["q"].to_numpy(dtype=float)[rows]

@@ -108,7 +108,7 @@ class Region:
     def sector(self, theta0: float, theta1: float) -> Region:
         """The part of an annulus between the angles θ0 < θ1 (rad)."""
         if self.kind != "annulus":
-            raise ValueError(f"Region.sector: only an annulus has sectors, not a {self.kind}")
+            raise InputError(f"Region.sector: only an annulus has sectors, not a {self.kind}")
         return dataclasses.replace(self, theta=(float(theta0), float(theta1)))
 
     def describe(self, scale: float = 1.0) -> dict:
@@ -128,7 +128,7 @@ class Region:
 def annulus(centre, r_in: float, r_out: float) -> Region:
     """The ring r_in < |x − centre| < r_out (r_in = 0: a disk)."""
     if not 0 <= r_in < r_out:
-        raise ValueError(f"annulus: need 0 <= r_in < r_out, got r_in={r_in}, r_out={r_out}")
+        raise InputError(f"annulus: need 0 <= r_in < r_out, got r_in={r_in}, r_out={r_out}")
     cx, cy = (float(v) for v in centre)
     return Region("annulus", centre=(cx, cy), r_in=float(r_in), r_out=float(r_out))
 
@@ -137,17 +137,17 @@ def polygon(vertices) -> Region:
     """A simple polygon from its (k, 2) vertices, in order (either orientation)."""
     v = np.asarray(vertices, dtype=float)
     if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.isfinite(v).all():
-        raise ValueError(f"polygon: need at least 3 finite (x, y) vertices, got shape {v.shape}")
+        raise InputError(f"polygon: need at least 3 finite (x, y) vertices, got shape {v.shape}")
     region = Region("polygon", vertices=v)
     if region.area() <= 0:
-        raise ValueError("polygon: the vertices enclose no area")
+        raise InputError("polygon: the vertices enclose no area")
     return region
 
 
 def rectangle(x0: float, y0: float, x1: float, y1: float) -> Region:
     """The rectangle x0 < x < x1, y0 < y < y1 (a polygon)."""
     if not (x1 > x0 and y1 > y0):
-        raise ValueError(f"rectangle: need x1 > x0 and y1 > y0, got {(x0, y0, x1, y1)}")
+        raise InputError(f"rectangle: need x1 > x0 and y1 > y0, got {(x0, y0, x1, y1)}")
     return polygon([(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
 
 
@@ -218,7 +218,7 @@ def grain_mask(x, y, r, *, spacing: float | None = None, closing: float | None =
     """
     x, y, r = (np.asarray(v, dtype=float) for v in (x, y, r))
     if len(x) < 3:
-        raise ValueError(f"grain_mask: {len(x)} grain(s), need at least 3")
+        raise InputError(f"grain_mask: {len(x)} grain(s), need at least 3")
     r_max = float(r.max())
     closing = 2.0 * r_max if closing is None else float(closing)
     spacing = 0.5 * float(np.median(r)) if spacing is None else float(spacing)
@@ -314,7 +314,7 @@ def fit_region(x, y, r, *, kind: str = "auto", spacing: float | None = None) -> 
     Region
     """
     if kind not in ("auto", "annulus", "mask"):
-        raise ValueError(f"fit_region: kind must be auto, annulus or mask, got {kind!r}")
+        raise InputError(f"fit_region: kind must be auto, annulus or mask, got {kind!r}")
     mask = grain_mask(x, y, r, spacing=spacing)
     if kind == "mask":
         return mask
@@ -353,7 +353,7 @@ def taper(region: Region, x, y, *, width: float) -> np.ndarray:
         w in [0, 1], the shape of ``x``.
     """
     if not width > 0:
-        raise ValueError(f"taper: width must be > 0, got {width}")
+        raise InputError(f"taper: width must be > 0, got {width}")
     d = region.distance(x, y)
     return np.where(d > 0, np.sin(0.5 * np.pi * np.minimum(d / width, 1.0)) ** 2, 0.0)
 
