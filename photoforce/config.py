@@ -11,7 +11,7 @@ Example (every key; those with a default may be left out)::
     [scene]
     name = "biax-run-12"
     meters_per_pixel = 1.0e-4   # m/px
-    polariscope = "dark"        # "dark" | "bright"
+    polariscope = "dark"        # "dark" | "bright" (circular) | "plane-dark" | "plane-bright"
     walls = true                # straight walls bound the packing
     periodic = false            # periodic cell (simulations only)
     friction = 0.5              # μ; 0 means frictionless (solve f_n only)
@@ -23,9 +23,11 @@ Example (every key; those with a default may be left out)::
     thickness = 3.0e-3          # m
 
     [images]
-    layout = "rgb"              # "rgb": one image, channels below; "pair": two images
+    layout = "rgb"              # "rgb": one image, channels below; "pair": two images;
+                                # "single": one image holds disks and fringes
     particle_channel = "red"    # rgb only: the unpolarized (disk) channel
     fringe_channel = "green"    # rgb only: the polarized (fringe) channel
+    channel = "green"           # single only: the channel of a colour image (grey: as is)
     polarized_pattern = "*_pol.*"      # pair only: glob of the fringe images
     unpolarized_pattern = "*_unpol.*"  # pair only: glob of the disk images
     blur_px = 0.7               # camera's Gaussian blur sigma (px), used by the fit model
@@ -47,6 +49,43 @@ Example (every key; those with a default may be left out)::
     [solve]
     preset = "balanced"         # "fast" | "balanced" | "accurate"
     radius_fit_px = 1.0         # half range of the frame's radius-offset fit; 0: radii as detected
+    # optional: each replaces the preset's value (photoforce.solve.SolveOptions, defaults shown)
+    misfit = 0.06               # poor-fit limit of a lone grain (RMS misfit / gain)
+    misfit_noise = 3.0          # a frame's limit: this × its median misfit ...
+    misfit_floor = 0.02         # ... at least this ...
+    misfit_max = 0.25           # ... and at most this
+    max_saturated = 0.25        # largest share of clipped pixels a fitted grain may have
+    max_cond = 1.0e6            # condition number above which a fit is ill_conditioned
+    min_pixels = 20             # fewest fitted pixels of a grain
+    rescue_rounds = 2           # rescue work of a poor fit (0: none)
+    rescue_keep = 2             # starts the rescue fits per stage
+    network_rounds = 2          # refits of poor fits from their neighbours' forces
+    rim_px = 1.5                # rim band left out of the fit (px)
+    contact_px = 3.0            # contact discs left out: radius max(contact_px,
+    contact_frac = 0.1          #   contact_frac × r) (px)
+    balance_weight = 0.02       # weight of the force and torque balance rows
+    response = "auto"           # model terms: "auto" (where the frame asks for it) | "on" | "off"
+    blur = "auto"               #   camera response γ, blur σ fitted to the frame,
+    bandwidth = "auto"          #   spectral bandwidth, contact width,
+    contact_width = "auto"      #   dark-field leak (disk floor above the gaps),
+    leak = "auto"               #   per-grain illumination gradient,
+    illumination = "auto"       #   per-grain residual birefringence
+    residual = "auto"
+    gamma = 2.2                 # the camera's response exponent when known (then not fitted)
+
+    [detect]                    # detection and contact thresholds (DetectOptions; defaults shown)
+    edge_sigma = 5.0            # an edge: smoothed gradient >= edge_sigma x the noise (of the
+                                #   pixels; in the single layout of the gradient) ...
+    edge_contrast = 0.02        # ... and >= this fraction of the disk/gap step, per px
+    min_votes = 0.25            # a centre candidate holds this fraction of a full rim's votes
+    min_coverage = 0.3          # share of a disk's in-image rays that must see its rim
+    max_residual = 0.04         # RMS rim residual, fraction of the smallest radius
+    contact_sigma = 3.0         # a lit pixel departs from its grain's unloaded level by
+    contact_level = 0.05        #   >= contact_sigma x (the noise; the flattest grains'
+                                #   texture up to contact_level x the fringe amplitude)
+    contact_share = 0.5         # a contact side is loaded when this share of its square is lit
+    gap_sigma = 4.0             # a pair's rim gap is at most touching + gap_sigma spreads
+    tolerance = 0.04            # candidate gap beyond touching, fraction of the smallest radius
 """
 
 from __future__ import annotations
@@ -61,11 +100,36 @@ from pathlib import Path
 from typing import Any
 
 from photoforce.errors import InputError
+from photoforce.photoelastic import POLARISCOPES
 
 CHANNELS = ("red", "green", "blue")
 MAX_FRICTION = 10.0  # μ above this is no friction coefficient of a granular material
 MAX_RADIUS_PX = 1.0e5  # px: a disk larger than any camera's image side
 PRESETS = ("fast", "balanced", "accurate")
+TERM_SWITCHES = ("auto", "on", "off")
+#: [solve] keys that replace the preset's value of the SolveOptions field of the same name:
+#: name → (type, lowest, highest) (inclusive; None: unbounded); the model-term switches take
+#: one of TERM_SWITCHES, ``gamma`` a positive number.
+SOLVE_NUMBERS = {
+    "misfit": (float, 1e-6, 1.0),
+    "misfit_noise": (float, 1.0, None),
+    "misfit_floor": (float, 0.0, 1.0),
+    "misfit_max": (float, 1e-6, 1.0),
+    "max_saturated": (float, 0.0, 1.0),
+    "max_cond": (float, 1.0, None),
+    "min_pixels": (int, 1, None),
+    "rescue_rounds": (int, 0, None),
+    "rescue_keep": (int, 1, None),
+    "network_rounds": (int, 0, None),
+    "rim_px": (float, 0.0, None),
+    "contact_px": (float, 0.0, None),
+    "contact_frac": (float, 0.0, 0.5),
+    "balance_weight": (float, 0.0, None),
+}
+SOLVE_TERMS = ("response", "blur", "bandwidth", "contact_width", "leak", "illumination",
+               "residual")
+MAX_GAMMA = 10.0  # a response exponent beyond this is no camera's
+LAYOUTS = ("rgb", "pair", "single")
 
 
 class ConfigError(InputError):
@@ -164,6 +228,56 @@ class SizeClass:
 
 
 @dataclass(frozen=True)
+class DetectOptions:
+    """Thresholds of detection and the contact test (``[detect]``), each a ratio to
+    something the image measures itself (noise, contrast, fringe amplitude, radius).
+
+    edge_sigma, edge_contrast: an edge pixel's smoothed gradient (1/px) is at least
+    ``edge_contrast`` × the disk/gap step and ``edge_sigma`` × the noise: the pixel noise
+    per px of smoothing, or in the single layout (fringes dim the rims) the smoothed
+    gradient's own noise;
+    min_votes: a centre candidate holds this fraction of a full rim's votes;
+    min_coverage: share of a disk's in-image rays that see its rim; max_residual:
+    RMS rim residual, fraction of the smallest radius. contact_sigma, contact_level:
+    a pixel is lit when its local mean departs from its grain's unloaded level by at
+    least ``contact_sigma`` × the noise and ``contact_sigma`` × the texture of the
+    flattest grains, that at most ``contact_level`` × the frame's fringe amplitude
+    (``photoforce.contacts.lit_levels``); contact_share: a contact side is loaded when
+    that share of its evidence square is lit; gap_sigma: a pair's rim gap is at most the
+    touching gap plus ``gap_sigma`` robust spreads; tolerance: candidate gap beyond
+    touching, fraction of the smallest radius.
+    """
+
+    edge_sigma: float = 5.0
+    edge_contrast: float = 0.02
+    min_votes: float = 0.25
+    min_coverage: float = 0.3
+    max_residual: float = 0.04
+    contact_sigma: float = 3.0
+    contact_level: float = 0.05
+    contact_share: float = 0.5
+    gap_sigma: float = 4.0
+    tolerance: float = 0.04
+
+
+SHARES = ("edge_contrast", "min_votes", "min_coverage", "max_residual", "contact_level",
+          "contact_share", "tolerance")  # DetectOptions fields that are fractions (<= 1)
+
+
+def _detect_options(table: dict[str, Any], source: str) -> DetectOptions:
+    """DetectOptions from a ``[detect]`` table: every key optional, each > 0 (shares ≤ 1)."""
+    reader = TableReader(table, "detect", source)
+    values = {}
+    for f in dataclasses.fields(DetectOptions):
+        value = reader.positive(f.name, f.default)
+        if f.name in SHARES:
+            reader.at_most(f.name, value, 1.0, "a fraction")
+        values[f.name] = value
+    reader.no_unknown()
+    return DetectOptions(**values)
+
+
+@dataclass(frozen=True)
 class Scene:
     """Calibration and choices of one experiment (or synthetic scene); SI units."""
 
@@ -181,6 +295,7 @@ class Scene:
     layout: str = "rgb"
     particle_channel: str = "red"
     fringe_channel: str = "green"
+    channel: str = "green"
     polarized_pattern: str = "*_pol.*"
     unpolarized_pattern: str = "*_unpol.*"
     blur_px: float = 0.0
@@ -188,6 +303,8 @@ class Scene:
     wall_positions_px: dict[str, float] = field(default_factory=dict)
     preset: str = "balanced"
     radius_fit_px: float = 1.0
+    solve_settings: dict[str, Any] = field(default_factory=dict)
+    detect: DetectOptions = field(default_factory=DetectOptions)
     source: str = "<in memory>"
 
     @property
@@ -214,7 +331,9 @@ class Scene:
             "images": {"layout": self.layout, "blur_px": self.blur_px,
                        "same_size": self.same_size},
             "size_classes": [{"name": c.name, "radius_px": c.radius_px} for c in self.size_classes],
-            "solve": {"preset": self.preset, "radius_fit_px": self.radius_fit_px},
+            "solve": {"preset": self.preset, "radius_fit_px": self.radius_fit_px,
+                      **self.solve_settings},
+            "detect": dataclasses.asdict(self.detect),
         }
         if self.expected_grains is not None:
             doc["scene"]["expected_grains"] = self.expected_grains
@@ -222,6 +341,8 @@ class Scene:
             doc["images"].update(
                 particle_channel=self.particle_channel, fringe_channel=self.fringe_channel
             )
+        elif self.layout == "single":
+            doc["images"]["channel"] = self.channel
         else:
             doc["images"].update(
                 polarized_pattern=self.polarized_pattern,
@@ -241,7 +362,7 @@ class Scene:
 
 def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     """Build and validate a Scene from a parsed TOML document."""
-    allowed = {"scene", "material", "images", "size_classes", "walls", "solve"}
+    allowed = {"scene", "material", "images", "size_classes", "walls", "solve", "detect"}
     unknown = sorted(set(doc) - allowed)
     if unknown:
         raise ConfigError(f"{source}: [{toml_key(str(unknown[0]))}] is not a known table")
@@ -258,7 +379,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     expected = s.get("expected_grains", int, None)
     if expected is not None and expected <= 0:
         raise s.fail("expected_grains", f"must be a positive integer, got {expected!r}")
-    layout = im.choice("layout", ("rgb", "pair"), "rgb")
+    layout = im.choice("layout", LAYOUTS, "rgb")
     particle = im.choice("particle_channel", CHANNELS, "red")
     fringe = im.choice("fringe_channel", CHANNELS, "green")
     if layout == "rgb" and particle == fringe:
@@ -309,7 +430,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
     scene = Scene(
         name=s.get("name", str, "scene"),
         meters_per_pixel=s.positive("meters_per_pixel"),
-        polariscope=s.choice("polariscope", ("dark", "bright"), "dark"),
+        polariscope=s.choice("polariscope", POLARISCOPES, "dark"),
         walls=walls,
         periodic=periodic,
         friction=friction,
@@ -320,6 +441,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         layout=layout,
         particle_channel=particle,
         fringe_channel=fringe,
+        channel=im.choice("channel", CHANNELS, "green"),
         polarized_pattern=im.get("polarized_pattern", str, "*_pol.*"),
         unpolarized_pattern=im.get("unpolarized_pattern", str, "*_unpol.*"),
         blur_px=blur,
@@ -328,11 +450,38 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<in memory>") -> Scene:
         wall_positions_px=wall_positions,
         preset=so.choice("preset", PRESETS, "balanced"),
         radius_fit_px=radius_fit,
+        solve_settings=_solve_settings(so),
+        detect=_detect_options(doc.get("detect", {}), source),
         source=source,
     )
     for reader in (s, m, im, so):
         reader.no_unknown()
     return scene
+
+
+def _solve_settings(so: TableReader) -> dict[str, Any]:
+    """The [solve] keys given beyond ``preset`` and ``radius_fit_px``, checked
+    (:data:`SOLVE_NUMBERS`, :data:`SOLVE_TERMS`, ``gamma``)."""
+    out: dict[str, Any] = {}
+    for key, (kind, lowest, highest) in SOLVE_NUMBERS.items():
+        value = so.get(key, kind, None)
+        if value is None:
+            continue
+        if value < lowest or highest is not None and value > highest:
+            span = f">= {lowest:g}" if highest is None else f"in [{lowest:g}, {highest:g}]"
+            raise so.fail(key, f"must be {span}, got {value!r}")
+        out[key] = value
+    for key in SOLVE_TERMS:
+        value = so.choice(key, TERM_SWITCHES, None) if key in so.table else None
+        if value is not None:
+            out[key] = value
+    gamma = so.positive("gamma", None)
+    if gamma is not None:
+        out["gamma"] = so.at_most("gamma", gamma, MAX_GAMMA, "a camera's response exponent")
+    if out.get("misfit_floor", 0.0) > out.get("misfit_max", math.inf):
+        raise so.fail("misfit_floor", f"must be <= misfit_max ({out['misfit_max']:g}), "
+                                      f"got {out['misfit_floor']!r}")
+    return out
 
 
 def load_scene(path: str | Path) -> Scene:

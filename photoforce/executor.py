@@ -18,8 +18,19 @@ import sys
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 
 from photoforce.errors import InputError, WorkerError
+
+
+def _chunk_size(n_items: int, workers: int) -> int:
+    """Items per chunk: about :data:`CHUNKS_PER_WORKER` chunks for each worker, at least 1."""
+    return max(1, n_items // (CHUNKS_PER_WORKER * max(workers, 1)))
+
+
+def _run_chunk(fn: Callable, chunk: list) -> list:
+    """``[fn(x) for x in chunk]``: one task of a chunked map."""
+    return [fn(x) for x in chunk]
 
 
 def _reporting(results: Iterable, progress: Callable[[int], None] | None) -> Iterable:
@@ -78,6 +89,10 @@ def _die_with_parent() -> None:
 
 
 DASK_CONNECT_TIMEOUT_S = 10.0  # s: a scheduler that does not answer by then is not there
+# Chunks per worker of a map: enough that the last ones even out the workers' loads (one
+# chunk's time is what a worker may idle at the end: 1228 grains on 2 workers make chunks
+# of 38 grains, ~1 s), few enough that sending them costs little.
+CHUNKS_PER_WORKER = 16
 PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h): signal sent when the parent dies
 
 
@@ -85,10 +100,10 @@ class ProcessExecutor(Executor):
     """A pool of local worker processes (``concurrent.futures``); pool started on first use.
 
     ``workers``: number of processes (default: the CPUs this process may use; at
-    least 1); ``chunksize``: items sent to a worker at a time (default: about 4
-    chunks per worker). Workers end with the parent process (Linux). A worker that
-    dies (killed, out of memory) is a :class:`~photoforce.errors.WorkerError`; the
-    pool is restarted on the next call.
+    least 1); ``chunksize``: items sent to a worker at a time (default: about
+    :data:`CHUNKS_PER_WORKER` chunks per worker). Workers end with the parent process
+    (Linux). A worker that dies (killed, out of memory) is a
+    :class:`~photoforce.errors.WorkerError`; the pool is restarted on the next call.
     """
 
     name = "processes"
@@ -107,7 +122,7 @@ class ProcessExecutor(Executor):
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              initializer=_die_with_parent)
-        chunk = self.chunksize or max(1, len(items) // (4 * self.workers))
+        chunk = self.chunksize or _chunk_size(len(items), self.workers)
         try:
             return list(_reporting(self._pool.map(fn, items, chunksize=chunk), progress))
         except BrokenProcessPool:
@@ -125,14 +140,18 @@ class ProcessExecutor(Executor):
 class DaskExecutor(Executor):
     """A dask.distributed cluster: ``client`` (a ``distributed.Client``) or its ``address``.
 
-    Needs the optional ``distributed`` extra (``pip install photoforce[distributed]``);
-    without it, or with a scheduler that does not answer within
-    ``DASK_CONNECT_TIMEOUT_S``, a one-line :class:`~photoforce.errors.InputError`.
+    Items go to the cluster in chunks (``chunksize`` items a task; default: about
+    :data:`CHUNKS_PER_WORKER` chunks per worker thread), so that the scheduler's cost
+    per task (about a millisecond) is paid per chunk, not per grain; ``progress`` is
+    called as each chunk finishes. Needs the optional ``distributed`` extra (``pip
+    install photoforce[distributed]``); without it, or with a scheduler that does not
+    answer within ``DASK_CONNECT_TIMEOUT_S``, a one-line
+    :class:`~photoforce.errors.InputError`.
     """
 
     name = "dask"
 
-    def __init__(self, client=None, address: str | None = None):
+    def __init__(self, client=None, address: str | None = None, chunksize: int | None = None):
         try:
             from distributed import Client
         except ImportError:
@@ -147,14 +166,24 @@ class DaskExecutor(Executor):
                 raise InputError(f"dask scheduler {address}: cannot connect within "
                                  f"{DASK_CONNECT_TIMEOUT_S:g} s ({exc})") from None
         self.client = client
+        self.chunksize = chunksize
 
     def map(self, fn, items, progress=None):
+        from distributed import as_completed
+
         items = list(items)
-        futures = self.client.map(fn, items, pure=False)
-        results = self.client.gather(futures)
-        if progress is not None:
-            progress(len(results))
-        return results
+        if not items:
+            return []
+        size = self.chunksize or _chunk_size(len(items), sum(self.client.nthreads().values()))
+        chunks = [items[k:k + size] for k in range(0, len(items), size)]
+        futures = self.client.map(partial(_run_chunk, fn), chunks, pure=False)
+        position = {future.key: k for k, future in enumerate(futures)}
+        results: list = [None] * len(futures)
+        for future in as_completed(futures):
+            results[position[future.key]] = future.result()
+            if progress is not None:
+                progress(len(results[position[future.key]]))
+        return [result for chunk in results for result in chunk]
 
     def close(self):
         if self._own:

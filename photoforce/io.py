@@ -136,7 +136,8 @@ class FrameError(InputError):
 
 @dataclass(frozen=True)
 class FrameRef:
-    """One frame of a folder: its name and image paths (fringe/particle; one path for rgb).
+    """One frame of a folder: its name and image paths (fringe/particle; one path for the
+    rgb and single layouts).
 
     In the pair layout ``fringe_path`` or ``particle_path`` is None where the partner
     image is missing; :func:`read_frame` then raises a :class:`FrameError`, as it
@@ -157,7 +158,9 @@ class FrameRef:
 class Frame:
     """A frame's two images as float arrays in [0, 1] (fraction of full scale).
 
-    ``saturated`` marks fringe pixels at full scale; ``bit_depth`` is 8 or 16.
+    ``saturated`` marks fringe pixels at full scale; ``bit_depth`` is 8 or 16. In the
+    single layout ``particle`` is the very array ``fringe`` (one image holds disks and
+    fringes; detection reads it as such, ``scene.layout``).
     """
 
     name: str
@@ -221,8 +224,8 @@ def _pair_ref(key: str, roles: dict[str, list[Path]]) -> FrameRef:
 def list_frames(folder: str | Path, scene) -> list[FrameRef]:
     """The frames of an image folder in acquisition order (natural sort of the names).
 
-    rgb layout: every file with an image suffix or an image signature is one frame,
-    named by its stem (by its full name where two files share a stem).
+    rgb and single layouts: every file with an image suffix or an image signature is
+    one frame, named by its stem (by its full name where two files share a stem).
     pair layout: files matching ``scene.polarized_pattern`` (fringes) and
     ``scene.unpolarized_pattern`` (disks) are paired by what the wildcards matched
     (the file suffix may differ); an unpaired file gives a FrameRef with a None
@@ -234,7 +237,7 @@ def list_frames(folder: str | Path, scene) -> list[FrameRef]:
     if not folder.is_dir():
         raise FrameError(f"{display(folder)}: image folder not found")
     files = [p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
-    if scene.layout == "rgb":
+    if scene.layout != "pair":
         images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES or sniff_format(p)]
         stems = Counter(display(p.stem) for p in images)
         # two files with one stem (x.png, x.tif) are two frames, named by their full names
@@ -252,7 +255,7 @@ def list_frames(folder: str | Path, scene) -> list[FrameRef]:
                     found.setdefault(display(key), {}).setdefault(role, []).append(p)
         refs = [_pair_ref(key, roles) for key, roles in found.items()]
     if not refs:
-        what = ("image files" if scene.layout == "rgb" else
+        what = ("image files" if scene.layout != "pair" else
                 f"files matching {scene.polarized_pattern!r} or {scene.unpolarized_pattern!r}")
         raise FrameError(f"{display(folder)}: no frames (no {what})")
     return sorted(refs, key=lambda r: natural_key(r.name))
@@ -305,16 +308,29 @@ def _grey(image: np.ndarray, path: Path) -> np.ndarray:
     return image
 
 
+def _single(image: np.ndarray, channel: str) -> np.ndarray:
+    """The one image of the single layout: a grey image as it is (also one stored as RGB
+    with equal channels), else the scene's ``channel`` of a colour image."""
+    if image.ndim == 3 and not ((image[..., 0] == image[..., 1]).all()
+                                and (image[..., 1] == image[..., 2]).all()):
+        return image[..., CHANNELS.index(channel)]
+    return image[..., 0] if image.ndim == 3 else image
+
+
 def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) -> Frame:
     """Read one frame in the scene's layout; ``shape`` (rows, cols) that it must have.
 
     rgb: one colour image, fringes and disks in ``scene.fringe_channel`` and
-    ``scene.particle_channel``; pair: the polarized and unpolarized images.
-    Any problem is a one-line :class:`FrameError` naming the file.
+    ``scene.particle_channel``; pair: the polarized and unpolarized images; single: one
+    image, grey or ``scene.channel`` of a colour image, that is fringe and particle
+    image at once. Any problem is a one-line :class:`FrameError` naming the file.
     """
     if ref.problem:
         raise FrameError(ref.problem)
-    if scene.layout == "rgb":
+    if scene.layout == "single":
+        path = ref.fringe_path or ref.particle_path
+        fringe = particle = _single(read_image(path), scene.channel)
+    elif scene.layout == "rgb":
         path = ref.fringe_path or ref.particle_path
         image = read_image(path)
         if image.ndim != 3:
@@ -343,11 +359,12 @@ def read_frame(ref: FrameRef, scene, *, shape: tuple[int, int] | None = None) ->
         raise FrameError(f"{display(path)}: size {fringe.shape[1]}x{fringe.shape[0]} differs from "
                          f"the folder's {shape[1]}x{shape[0]} (scene images.same_size)")
     full = float(np.iinfo(fringe.dtype).max)
+    fringe_float = fringe / full
     return Frame(
         name=ref.name,
         paths=ref.paths,
-        fringe=fringe / full,
-        particle=particle / full,
+        fringe=fringe_float,
+        particle=fringe_float if particle is fringe else particle / full,
         bit_depth=8 if fringe.dtype == np.uint8 else 16,
         saturated=fringe == full,
     )

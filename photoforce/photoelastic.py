@@ -13,6 +13,17 @@ not depend on t, and
 
     dark field:   I = I0 sin²(π N)        bright field: I = I0 cos²(π N)
 
+Beyond DESIGN.md §3, for real polariscopes (:func:`intensity_partials`): a plane
+polariscope (crossed or parallel polarizers along the image axes) multiplies
+sin²(πN) by the isoclinic term sin²(2φ) = 4σxy²/Δσ², φ the principal-stress angle
+(tan 2φ = 2σxy/(σxx − σyy)); a source of relative spectral width w (Gaussian)
+replaces sin²(πN) by its average over the spectrum,
+⟨sin²(πN λ0/λ)⟩ = ½(1 − cos(2πN) e^{−2(πNw)²}) (:func:`visibility`, to first
+order in w); an imperfect extinction (leak ℓ) keeps a share ℓ of the light in
+the dark field, I = ℓ + (1 − ℓ) S, and takes it off the bright field's
+modulation, I = 1 − (1 − ℓ) S. A contact of finite width spreads its force over
+an arc of the rim (:func:`difference_basis`, ``half_angle``).
+
 Points are given relative to the disk centre in metres, image frame
 (x = column, y = row, y down). The principal stress difference only needs
 a = σxx − σyy and b = σxy, both linear in θ: :func:`difference_basis` returns
@@ -24,7 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
-POLARISCOPES = ("dark", "bright")
+POLARISCOPES = ("dark", "bright", "plane-dark", "plane-bright")
+ARC_NODES = 7  # quadrature nodes of a finite contact's semi-elliptic (Hertz) load
 
 
 def fringe_number(force, diameter, fringe_value):
@@ -87,15 +99,34 @@ def principal_stress_difference(stress):
     return np.hypot(stress[:, 0] - stress[:, 1], 2.0 * stress[:, 2])
 
 
-def difference_basis(x, y, beta, radius):
+def difference_basis(x, y, beta, radius, half_angle=0.0):
     """Design matrices of a = t(σxx − σyy) and b = t σxy per unit force.
 
     Returns ``(A, B)``, each (P, 2K) in 1/m, columns ordered
     (f_n,0, f_t,0, f_n,1, f_t,1, …): for parameters θ (N), ``A @ θ`` and
     ``B @ θ`` are t·(σxx − σyy) and t·σxy (N/m), so the fringe order is
     N = sqrt((Aθ)² + 4(Bθ)²) / f_σ, whatever the thickness.
+
+    ``half_angle`` (rad) > 0: each contact's force *vector* is spread over the rim
+    arc β ± half_angle with a semi-elliptic (Hertz) weight √(1 − u²), u = δ/half_angle,
+    integrated by Gauss–Chebyshev quadrature of the second kind (:data:`ARC_NODES`
+    nodes): a node at β + δ carries (f_n cos δ − f_t sin δ, f_n sin δ + f_t cos δ) in
+    its own frame, so the resultant force is the point load's. Columns stay per contact.
     """
     beta = np.atleast_1d(np.asarray(beta, dtype=float))
+    if half_angle > 0:
+        k = np.arange(1, ARC_NODES + 1) * np.pi / (ARC_NODES + 1)
+        delta, weight = half_angle * np.cos(k), np.sin(k) ** 2
+        weight = weight / weight.sum()
+        nodes = (beta[:, None] + delta[None, :]).ravel()
+        a, b = difference_basis(x, y, nodes, radius)
+        # (P, K, S, 2) node columns → per contact: Σ_s w_s R(δ_s) applied to (f_n, f_t)
+        turn = np.stack((np.stack((np.cos(delta), np.sin(delta))),
+                         np.stack((-np.sin(delta), np.cos(delta)))))  # (out, in, S)
+        n_pts = a.shape[0]
+        a = np.einsum("pksi,ois,s->pko", a.reshape(n_pts, beta.size, ARC_NODES, 2), turn, weight)
+        b = np.einsum("pksi,ois,s->pko", b.reshape(n_pts, beta.size, ARC_NODES, 2), turn, weight)
+        return a.reshape(n_pts, 2 * beta.size), b.reshape(n_pts, 2 * beta.size)
     rx, ry, inv4 = _flamant_terms(x, y, beta, radius)
     c, s = np.cos(beta), np.sin(beta)
     g = (-2.0 / np.pi) * inv4
@@ -125,38 +156,132 @@ def fringe_order(x, y, beta, f_n, f_t, radius, fringe_value):
     return np.hypot(a_mat @ theta, 2.0 * (b_mat @ theta)) / fringe_value
 
 
-def intensity_from_order(order, polariscope="dark", i0=1.0):
-    """Polariscope intensity of fringe order N: I0 sin²(πN) (dark) or I0 cos²(πN) (bright)."""
+def check_polariscope(polariscope: str) -> None:
+    """A ValueError naming :data:`POLARISCOPES` for any other value."""
     if polariscope not in POLARISCOPES:
         raise ValueError(f"polariscope must be one of {POLARISCOPES}, got {polariscope!r}")
-    phase = np.sin(np.pi * np.asarray(order)) ** 2
-    return i0 * (phase if polariscope == "dark" else 1.0 - phase)
 
 
-def intensity(x, y, beta, f_n, f_t, radius, fringe_value, polariscope="dark", i0=1.0):
+def outside_light(polariscope: str) -> float:
+    """Light (I0 = 1) where no disk is: 0 between crossed polarizers, 1 between parallel."""
+    check_polariscope(polariscope)
+    return 1.0 if polariscope.endswith("bright") else 0.0
+
+
+def visibility(order, bandwidth=0.0, derivative=True):
+    """Spectrum-averaged dark-field light ⟨sin²(πN λ0/λ)⟩ and its derivative in N.
+
+    A Gaussian source of relative width w = ``bandwidth`` (standard deviation of
+    λ/λ0): to first order in w the phase 2πN λ0/λ is Gaussian with standard deviation
+    2πNw, so ⟨sin²⟩ = ½(1 − cos(2πN) e^{−2(πNw)²}); w = 0 gives sin²(πN).
+
+    Returns
+    -------
+    value, derivative : numpy.ndarray
+        V(N) and dV/dN = e^{−2(πNw)²} (π sin 2πN + 2π²w²N cos 2πN) (None when
+        ``derivative`` is False).
+    """
+    order = np.asarray(order, dtype=float)
+    if not bandwidth:
+        value = np.sin(np.pi * order) ** 2
+        return value, (np.pi * np.sin(2.0 * np.pi * order) if derivative else None)
+    damp = np.exp(-2.0 * (np.pi * bandwidth * order) ** 2)
+    cos2 = np.cos(2.0 * np.pi * order)
+    value = 0.5 * (1.0 - cos2 * damp)
+    if not derivative:
+        return value, None
+    sin2 = np.sin(2.0 * np.pi * order)
+    return value, damp * (np.pi * sin2 + 2.0 * (np.pi * bandwidth) ** 2 * order * cos2)
+
+
+def intensity_partials(a, b, fringe_value, polariscope="dark", bandwidth=0.0, leak=0.0,
+                       derivatives=True):
+    """Polariscope light I (I0 = 1) of a = t(σxx − σyy), b = t σxy (N/m), and ∂I/∂a, ∂I/∂b.
+
+    Circular: S = V(N); plane: S = sin²(2φ) V(N), sin²(2φ) = 4b²/(a² + 4b²)
+    (polarizers along the image axes); V = :func:`visibility` with ``bandwidth``.
+    Dark field (``"dark"``, ``"plane-dark"``): I = ℓ + (1 − ℓ) S; bright field:
+    I = 1 − (1 − ℓ) S, ℓ = ``leak``. Where Δ = 0 the derivatives are taken as 0.
+
+    Returns
+    -------
+    value, d_a, d_b : numpy.ndarray
+        I, ∂I/∂a and ∂I/∂b (m/N); the derivatives are None when ``derivatives`` is False.
+    """
+    check_polariscope(polariscope)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    delta = np.hypot(a, 2.0 * b)
+    plane = polariscope.startswith("plane")
+    if not (plane or bandwidth or leak):  # DESIGN.md §3's circular polariscope, fewest steps
+        phase = (np.pi / fringe_value) * delta
+        value = np.sin(phase) ** 2
+        sign = -1.0 if outside_light(polariscope) else 1.0
+        if not derivatives:
+            return (1.0 - value if sign < 0 else value), None, None
+        # ∂I/∂a = ±π sin 2πN · a/(Δ f_σ), ∂I/∂b = ±π sin 2πN · 4b/(Δ f_σ)
+        w = (sign * np.pi / fringe_value) * np.sin(2.0 * phase) / np.maximum(delta, 1e-300)
+        return (1.0 - value if sign < 0 else value), w * a, (4.0 * w) * b
+    value, slope = visibility(delta / fringe_value, bandwidth, derivatives)
+    d_a = d_b = None
+    if plane or derivatives:
+        safe = np.where(delta > 0, delta, 1.0)
+    if derivatives:  # ∂Δ/∂a = a/Δ, ∂Δ/∂b = 4b/Δ
+        w = slope / (fringe_value * safe)
+        d_a, d_b = w * a, 4.0 * w * b
+    if plane:
+        cos2, sin2 = a / safe, 2.0 * b / safe  # cos 2φ, sin 2φ
+        q = sin2 * sin2
+        if derivatives:
+            v_over = value / safe
+            # ∂q/∂a = −2 cos2φ sin²2φ / Δ, ∂q/∂b = 4 cos²2φ sin2φ / Δ
+            d_a = q * d_a - 2.0 * cos2 * q * v_over
+            d_b = q * d_b + 4.0 * cos2 * cos2 * sin2 * v_over
+        value = q * value
+    depth = 1.0 - leak
+    if outside_light(polariscope):
+        value = 1.0 - depth * value
+        depth = -depth
+    elif leak:
+        value = leak + depth * value
+    if derivatives and depth != 1.0:
+        d_a, d_b = depth * d_a, depth * d_b
+    return value, d_a, d_b
+
+
+def intensity_from_order(order, polariscope="dark", i0=1.0, bandwidth=0.0, leak=0.0):
+    """Circular-polariscope light of fringe order N: I0 ℓ + I0 (1 − ℓ) V(N) (dark) or
+    I0 (1 − (1 − ℓ) V(N)) (bright), V = :func:`visibility` (sin²(πN) for no bandwidth).
+
+    A plane polariscope also needs the principal direction: :func:`intensity_partials`.
+    """
+    check_polariscope(polariscope)
+    if polariscope.startswith("plane"):
+        raise ValueError(f"polariscope {polariscope!r} needs the stress direction, not only "
+                         "the fringe order: use intensity_partials")
+    value = visibility(order, bandwidth)[0]
+    depth = 1.0 - leak
+    return i0 * (1.0 - depth * value if outside_light(polariscope) else leak + depth * value)
+
+
+def intensity(x, y, beta, f_n, f_t, radius, fringe_value, polariscope="dark", i0=1.0,
+              bandwidth=0.0, leak=0.0):
     """Polariscope intensity at points (x, y) (m) of a disk under the given contact forces."""
-    order = fringe_order(x, y, beta, f_n, f_t, radius, fringe_value)
-    return intensity_from_order(order, polariscope, i0)
+    a_mat, b_mat = difference_basis(x, y, beta, radius)
+    theta = pack_forces(f_n, f_t)
+    value = intensity_partials(a_mat @ theta, b_mat @ theta, fringe_value, polariscope,
+                               bandwidth, leak)[0]
+    return i0 * value
 
 
-def intensity_jacobian(a_mat, b_mat, theta, fringe_value, polariscope="dark", i0=1.0):
+def intensity_jacobian(a_mat, b_mat, theta, fringe_value, polariscope="dark", i0=1.0,
+                       bandwidth=0.0, leak=0.0):
     """Intensity and its analytic derivatives with respect to θ.
 
     ``a_mat``, ``b_mat`` from :func:`difference_basis`; ``theta`` (N).
-    Returns ``(I, J)``: I (P,), J = ∂I/∂θ (P, 2K) in 1/N. Where Δσ = 0 the
+    Returns ``(I, J)``: I (P,), J = ∂I/∂θ (P, 2K) in 1/N
+    (:func:`intensity_partials` through a = Aθ, b = Bθ). Where Δσ = 0 the
     derivative of |·| is taken as 0 (the intensity is stationary there).
     """
-    if polariscope not in POLARISCOPES:
-        raise ValueError(f"polariscope must be one of {POLARISCOPES}, got {polariscope!r}")
-    a = a_mat @ theta
-    b = b_mat @ theta
-    delta = np.hypot(a, 2.0 * b)
-    order = delta / fringe_value
-    phase = np.sin(np.pi * order) ** 2
-    value = i0 * (phase if polariscope == "dark" else 1.0 - phase)
-    safe = np.where(delta > 0, delta, 1.0)
-    d_order = (a[:, None] * a_mat + 4.0 * b[:, None] * b_mat) / (safe * fringe_value)[:, None]
-    d_order[delta == 0] = 0.0
-    sign = 1.0 if polariscope == "dark" else -1.0
-    jac = (sign * i0 * np.pi * np.sin(2.0 * np.pi * order))[:, None] * d_order
-    return value, jac
+    value, d_a, d_b = intensity_partials(a_mat @ theta, b_mat @ theta, fringe_value,
+                                         polariscope, bandwidth, leak)
+    return i0 * value, i0 * (d_a[:, None] * a_mat + d_b[:, None] * b_mat)

@@ -47,11 +47,13 @@ why in a column.
 =================  =========================  ==========================================
 stage              consumes                   adds
 =================  =========================  ==========================================
-detect             the particle image         grain rows; ``edge`` (bool: cut by the
-                                              image border or a wall), ``size_class``
-contacts           every grain row            candidate contact rows, both directions;
-                                              ``valid`` (bool: a contact, by its G² and
-                                              gap evidence), ``g2_i``, ``g2_j``, ``gap_px``
+detect             the particle image; in     grain rows; ``edge`` (bool: cut by the
+                   the single layout the one  image border, less its padding, or a
+                   image, fringes and all     wall), ``size_class``
+contacts           every grain row; the       candidate contact rows, both directions;
+                   fringe image               ``valid`` (bool: a contact, by its lit
+                                              share and gap evidence), ``lit_i``,
+                                              ``lit_j``, ``g2_i``, ``g2_j``, ``gap_px``
 solve              grains; contact rows with  grain ``solved``, ``flag``; contact
                    ``valid`` True (the rest   ``f_n``, ``f_t`` (NaN when unknown),
                    are returned unfitted,     ``solved``, ``flag``, errors
@@ -66,8 +68,10 @@ correlation        grains with                S(q), cuts, K(γ)
 
 Status columns:
 
-- contact ``valid``: the candidate is a contact (evidence above the image's own
-  noise and a touching gap). ``valid`` False rows are rejected candidates, kept
+- contact ``valid``: the candidate is a contact (a lit share of its evidence
+  squares — fringes departing from the grain's unloaded level by more than the
+  image's own noise and a share of its fringe amplitude — and a touching gap;
+  ``photoforce.contacts``). ``valid`` False rows are rejected candidates, kept
   for QC; they are not contacts and never count (not in ``n_contacts`` of the
   summary, not in a grain's stress).
 - contact ``solved``: the row has a force (finite ``f_n``, ``f_t``) that the

@@ -1,4 +1,5 @@
-"""Benchmark of detection + contacts on a ≥1000-disk synthetic jammed packing.
+"""Benchmark of detection + contacts on a ≥1000-disk synthetic jammed packing (and, with
+--real, on the real photographs of ../shared/data against hand counts).
 
 A walled bidisperse packing (size ratio 1.4, half large) is rendered at ~2240×2240 px
 (r_small 26.5 px) by an 8-bit camera with blur 0.7 px, Poisson and read noise. Prints
@@ -11,22 +12,31 @@ Contact scoring: a valid found contact matching a true contact of any force is n
 a false positive; a true contact above 0.1 fringe that is not found valid is a miss.
 
     python pipelines/bench_detect.py [--n 1228] [--threads 1] [--out out/bench_detect.json]
+
+``--real [DATA]`` runs every photo of ``pipelines/real_scenes/expected.csv`` (hand counts:
+disks fully inside the image and disks cut by its border) with its scene file from
+``pipelines/real_scenes/``: disks found (inside / cut by the border, against the counts),
+valid grain–grain and wall contacts, seconds; for the PeGS frames the agreement with
+PeGS2's own contact list (ids mapped by centre) and whether the crop and the full frame
+give the same grains (20 rows apart) and the same valid contacts.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 from scipy.spatial import cKDTree
 
 from photoforce.camera import Camera
-from photoforce.config import Scene, SizeClass
+from photoforce.config import Scene, SizeClass, load_scene
 from photoforce.contacts import find_contacts
-from photoforce.detect import detect_disks, detect_walls, mark_edges
-from photoforce.io import write_json
+from photoforce.detect import detect_disks, detect_frame, detect_walls, mark_edges
+from photoforce.io import FrameRef, read_frame, write_json
 from photoforce.packing import jammed_packing, packing_to_scene
 from photoforce.photoelastic import fringe_number
 from photoforce.synth import render_frame
@@ -40,8 +50,71 @@ def keys(table, id_map=None):
             for i, j, w in table[["i", "j", "wall"]].itertuples(index=False)}
 
 
+SCENES = Path(__file__).resolve().parent / "real_scenes"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+PEGS2 = "real/pegs2_step09-0001"  # PeGS2's own grains and contacts of the full frame
+
+
+def pegs2_agreement(grains, contacts, data=DATA) -> dict:
+    """Precision and recall of the valid contacts against PeGS2's list of the Step09 frame.
+
+    ``grains``, ``contacts``: this detection in full-frame pixels. PeGS2's ids map to the
+    nearest centre; its wall contacts map by angle to the wall they face.
+    """
+    theirs = pd.read_csv(data / f"{PEGS2}_grains.csv")
+    listed = pd.read_csv(data / f"{PEGS2}_contacts.csv")
+    dist, near = cKDTree(grains[["x_px", "y_px"]].to_numpy()).query(
+        theirs[["x_px", "y_px"]].to_numpy())
+    ours = dict(zip(theirs.id, grains.id.to_numpy()[near], strict=True))
+    faces = {"right": 0.0, "bottom": np.pi / 2, "left": np.pi, "top": -np.pi / 2}
+    facing = lambda beta: min(faces, key=lambda f: abs(np.angle(np.exp(1j * (faces[f] - beta)))))  # noqa: E731
+    ref = {(ours[i], facing(beta)) if j < 0 else tuple(sorted((ours[i], ours[j])))
+           for i, j, beta in listed[["id", "neighbour", "beta_rad"]].itertuples(index=False)}
+    valid = keys(contacts[contacts.valid])
+    hit = len(ref & valid)
+    return {"pegs2_grains_matched": int((dist < 3.0).sum()), "pegs2_contacts": len(ref),
+            "pegs2_in_candidates": len(ref & keys(contacts)), "valid": len(valid),
+            "precision_vs_pegs2": hit / max(len(valid), 1), "recall_vs_pegs2": hit / len(ref)}
+
+
+def real(data: Path) -> list[dict]:
+    """Detection and contacts on every photo of ``expected.csv``; prints one row each."""
+    expected = pd.read_csv(SCENES / "expected.csv")
+    rows, pegs = [], {}
+    for photo, scene_name, inside, cut in expected[
+            ["photo", "scene", "inside", "cut"]].itertuples(index=False):
+        scene = load_scene(SCENES / f"{scene_name}.toml")
+        path = data / photo
+        t0 = time.perf_counter()
+        frame = read_frame(FrameRef(path.stem, path, path), scene)
+        grains, walls = detect_frame(frame.particle, scene)
+        found = find_contacts(grains, frame.fringe, scene, walls=walls)
+        ok = found[found.valid]
+        row = {"photo": photo, "inside": f"{int((~grains.edge).sum())}/{inside}",
+               "cut": f"{int(grains.edge.sum())}/{cut}",
+               "valid_pairs": int(ok[ok.j != WALL].contact_id.nunique()),
+               "valid_walls": int((ok.j == WALL).sum()),
+               "seconds": round(time.perf_counter() - t0, 1)}
+        if scene_name.startswith("pegs"):
+            shift = 0.0 if "full" in scene_name else 20.0  # the crop is rows 20–820
+            pegs[scene_name] = (grains.assign(y_px=grains.y_px + shift), found)
+            row.update(pegs2_agreement(*pegs[scene_name], data))
+        rows.append(row)
+        print("  ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in row.items()))
+    if len(pegs) == 2:
+        (a, ca), (b, cb) = pegs["pegs_step09"], pegs["pegs2_full"]
+        same = (len(a) == len(b) and np.allclose(a[["x_px", "y_px", "r_px"]],
+                                                 b[["x_px", "y_px", "r_px"]], atol=1e-6)
+                and keys(ca[ca.valid]) == keys(cb[cb.valid]))
+        print(f"crop and full frame: same grains (20 rows apart) and valid contacts: {same}")
+    return rows
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--real", nargs="?", const=DATA, type=Path, default=None,
+                    help="the real photographs instead (default folder ../shared/data)")
     ap.add_argument("--n", type=int, default=1228)
     ap.add_argument("--r-small", type=float, default=26.5)
     ap.add_argument("--seed", type=int, default=3)
@@ -50,6 +123,8 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.threads > 0:
         cv2.setNumThreads(args.threads)
+    if args.real is not None:
+        return {"real": real(args.real)}
     scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, blur_px=0.7,
                   size_classes=(SizeClass("small", args.r_small),
                                 SizeClass("large", 1.4 * args.r_small)))

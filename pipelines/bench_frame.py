@@ -50,7 +50,7 @@ folder, out, executor = sys.argv[1:4]
 scene = load_scene(folder + "/scene.toml")
 with make_executor(executor) as ex:
     start = time.perf_counter()
-    run_folder(folder, out, scene, executor=ex)
+    run_folder(folder, out, scene, executor=ex, resume=False)
     print(time.perf_counter() - start)
 """
 
@@ -58,7 +58,7 @@ with make_executor(executor) as ex:
 def make_folder(n_grains: int, folder: Path, preset: str) -> Scene:
     """Render one frame of ``n_grains`` disks into ``folder`` (with scene.toml and truth)."""
     packing = jammed_packing(n_grains, 1e-3, size_ratio=1.4, friction=0.5, walls=True, seed=11)
-    radius = PX_PER_GRAIN * np.sqrt(n_grains) / packing.box[0] / 2
+    radius = float(PX_PER_GRAIN * np.sqrt(n_grains) / packing.box[0] / 2)  # TOML-writable
     scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, walls=True,
                   blur_px=0.7, preset=preset,
                   size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)))
@@ -119,8 +119,8 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(s) for s in args.sizes.split(",")):
-            folder = Path(tmp) / f"n{n}"
+        for k, n in enumerate(int(s) for s in args.sizes.split(",")):
+            folder = Path(tmp) / f"n{n}_{k}"  # a size may repeat (interleaved reruns)
             scene = make_folder(n, folder, args.preset)
             row = {"n": n, **measure(folder, scene, args.executor)}
             if args.baseline:
@@ -140,6 +140,10 @@ def main() -> None:
         if args.baseline:
             line += f" {r['baseline_wall_seconds']:9.2f} {r['ratio_to_baseline']:6.2f}"
         print(line)
+    if len({r["n"] for r in rows}) > 1:
+        per_grain = [r["seconds_per_grain"] for r in rows]
+        print(f"seconds per grain over {min(r['n'] for r in rows)}–{max(r['n'] for r in rows)} "
+              f"disks: {max(per_grain) / min(per_grain):.2f}× from the lowest to the highest")
     for r in rows:
         print(f"{r['n']} disks: flags {r['flag_counts']}, radius offset "
               f"{r['radius_offset_px']:+.3f} px, Γ {r['gamma']:.4g}, stress on {r['n_stress']}")

@@ -3,12 +3,16 @@
 Frames are rendered by ``photoforce.mismatch`` (5×5 sub-pixel sampling, and one
 departure from the solver's camera and physics at a time: gamma, spectral
 bandwidth, extinction leak, illumination gradient, finite contact width,
-residual birefringence, a defocus PSF, JPEG), then solved with the scene's
-default model. With ``--geometry true`` (default) the solver gets the true
-disks and contacts, so the table measures the fit alone; ``--geometry detect``
-runs the whole frame (:func:`photoforce.reduce_frame`). Printed per effect:
-contacts above 0.1 of the median load that are solved (share), median and p95
-vector force error |Δf|/|f| over them, grains flagged, seconds. Run::
+residual birefringence, a defocus PSF, JPEG), then solved three ways: every model
+term off (DESIGN.md §3's model, as before the terms existed), the default ("auto":
+each term where the frame's calibration grains ask for it, :mod:`photoforce.solve.terms`)
+and the matching terms on (the rest off: which term buys what). With ``--geometry
+true`` (default) the solver gets the true disks and contacts, so the table measures
+the fit alone; ``--geometry detect`` runs the whole frame
+(:func:`photoforce.reduce_frame`). Printed per effect and way: contacts above 0.1 of
+the median load that are solved (share), median and p95 vector force error |Δf|/|f|
+over them, grains flagged, seconds per grain (wall clock), and the terms the default
+switched on. Run::
 
     python pipelines/bench_mismatch.py [--grains 40] [--seeds 2] [--out out/bench_mismatch.json]
 """
@@ -20,7 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from photoforce import solve, truth
 from photoforce.api import reduce_frame
@@ -44,6 +47,16 @@ CASES = {
     "all of them": Effects(gamma=2.2, bandwidth=0.05, leak=0.03, illumination=0.2,
                            contact_width=4.0, residual=0.2, psf="defocus", jpeg=85),
 }
+#: the model terms that describe each effect (JPEG has none; the 5×5 sampling none either)
+MATCHING = {
+    "gamma 2.2": ("response",), "bandwidth 5 %": ("bandwidth",), "leak 3 %": ("leak",),
+    "illumination ±10 %": ("illumination",), "contact width 4 px": ("contact_width",),
+    "residual 0.2 fringe": ("residual",), "defocus PSF": ("blur",),
+    "all of them": ("response", "bandwidth", "leak", "illumination", "contact_width", "residual",
+                    "blur"),
+}
+TERMS = ("response", "blur", "bandwidth", "contact_width", "leak", "illumination", "residual")
+WAYS = ("off", "auto", "matching")
 SCENE = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=MU, blur_px=0.7, walls=True,
               size_classes=(SizeClass("small", RADIUS), SizeClass("large", 1.4 * RADIUS)))
 
@@ -60,14 +73,23 @@ def scenes(n_grains: int, seeds: int):
     return out
 
 
-def solve_case(frame, grains, contacts, geometry: str):
+def switches(way: str, effect: str) -> dict:
+    """The model-term switches of one way of solving (see the module docstring)."""
+    if way == "auto":
+        return {}
+    on = MATCHING.get(effect, ()) if way == "matching" else ()
+    return {t: "on" if t in on else "off" for t in TERMS}
+
+
+def solve_case(frame, grains, contacts, geometry: str, terms: dict):
     """(grains_out, contacts_out) of one rendered frame."""
+    scene = SCENE.replace(solve_settings=terms)
     if geometry == "detect":
         image = frame_from_arrays("mismatch", frame.fringe, frame.particle)
-        result = reduce_frame(image, SCENE)
+        result = reduce_frame(image, scene)
         return result.grains, result.contacts
     valid = contacts.assign(valid=True)
-    return solve.solve_frame(frame.fringe / 255.0, frame.grains, valid, SCENE,
+    return solve.solve_frame(frame.fringe / 255.0, frame.grains, valid, scene,
                              saturated=frame.fringe == 255)
 
 
@@ -75,29 +97,51 @@ def run(n_grains: int, seeds: int, geometry: str) -> list[dict]:
     cases = scenes(n_grains, seeds)
     rows = []
     for name, effects in CASES.items():
-        errors, solved, flagged, seconds, n_grains_total = [], [], 0, 0.0, 0
-        for seed, (grains, contacts, shape) in enumerate(cases):
-            frame = render_mismatch(grains, contacts, SCENE, shape, effects, Camera(), seed=seed)
-            start = time.perf_counter()
-            g_out, c_out = solve_case(frame, frame.grains, contacts, geometry)
-            seconds += time.perf_counter() - start
-            table = truth.compare_forces(g_out, c_out, frame.grains, contacts)
-            loaded = table[table["load"] > 0.1]
-            solved.append(loaded["solved"].to_numpy())
-            errors.append(loaded.loc[loaded["solved"], "error"].to_numpy())
-            flagged += int(g_out["flag"].str.contains("poor_fit|not_converged").sum())
-            n_grains_total += len(g_out)
-        err = np.concatenate(errors)
-        rows.append({
-            "effect": name, "effects": effects.to_dict(), "geometry": geometry,
-            "contacts": int(sum(len(s) for s in solved)),
-            "solved_share": float(np.concatenate(solved).mean()),
-            "median_error": float(np.median(err)) if err.size else float("nan"),
-            "p95_error": float(np.percentile(err, 95)) if err.size else float("nan"),
-            "flagged_share": flagged / n_grains_total,
-            "seconds_per_grain": seconds / n_grains_total,
-        })
+        frames = [render_mismatch(grains, contacts, SCENE, shape, effects, Camera(), seed=seed)
+                  for seed, (grains, contacts, shape) in enumerate(cases)]
+        for way in WAYS:
+            if way == "matching" and name not in MATCHING:
+                continue
+            errors, solved, flagged, seconds, n_grains_total, chosen = [], [], 0, 0.0, 0, []
+            for frame, (_, contacts, _) in zip(frames, cases, strict=True):
+                start = time.perf_counter()
+                g_out, c_out = solve_case(frame, frame.grains, contacts, geometry,
+                                          switches(way, name))
+                seconds += time.perf_counter() - start
+                table = truth.compare_forces(g_out, c_out, frame.grains, contacts)
+                loaded = table[table["load"] > 0.1]
+                solved.append(loaded["solved"].to_numpy())
+                errors.append(loaded.loc[loaded["solved"], "error"].to_numpy())
+                flagged += int(g_out["flag"].str.contains("poor_fit|not_converged").sum())
+                n_grains_total += len(g_out)
+                chosen.append(g_out.attrs.get("photometry", {}))
+            err = np.concatenate(errors)
+            rows.append({
+                "effect": name, "way": way, "effects": effects.to_dict(), "geometry": geometry,
+                "contacts": int(sum(len(s) for s in solved)),
+                "solved_share": float(np.concatenate(solved).mean()),
+                "median_error": float(np.median(err)) if err.size else float("nan"),
+                "p95_error": float(np.percentile(err, 95)) if err.size else float("nan"),
+                "flagged_share": flagged / n_grains_total,
+                "seconds_per_grain": seconds / n_grains_total,
+                "photometry": chosen,
+            })
+            print(f"  done {name} / {way}", flush=True)
     return rows
+
+
+def _terms(row) -> str:
+    """The terms switched on per frame, with their fitted values where they have one."""
+    out = []
+    for ph in row["photometry"]:
+        parts = []
+        for term in ph.get("terms", []):
+            value = {"response": f"γ={ph['gamma']:.2f}", "blur": f"σ={ph['blur_px']:.2f}",
+                     "bandwidth": f"w={ph['bandwidth']:.3f}", "leak": f"ℓ={ph['leak']:.3f}",
+                     "contact_width": f"a={ph['contact_width_px']:.1f}"}.get(term, term)
+            parts.append(value)
+        out.append(" ".join(parts) or "-")
+    return " | ".join(out)
 
 
 def main() -> None:
@@ -108,14 +152,14 @@ def main() -> None:
     parser.add_argument("--out", default="out/bench_mismatch.json")
     args = parser.parse_args()
     rows = run(args.grains, args.seeds, args.geometry)
-    table = pd.DataFrame(rows)
     print(f"model mismatch, {args.seeds} frame(s) of {args.grains} disks, r = {RADIUS:g} px, "
           f"geometry {args.geometry}; contacts above 0.1 of the median load")
-    print(f"{'effect':28s} {'contacts':>8s} {'solved':>7s} {'median':>8s} {'p95':>8s} "
-          f"{'flagged':>8s} {'s/grain':>8s}")
-    for r in table.itertuples():
-        print(f"{r.effect:28s} {r.contacts:8d} {r.solved_share:7.1%} {r.median_error:8.2%} "
-              f"{r.p95_error:8.2%} {r.flagged_share:8.1%} {r.seconds_per_grain:8.3f}")
+    print(f"{'effect':26s} {'way':8s} {'contacts':>8s} {'solved':>7s} {'median':>8s} "
+          f"{'p95':>8s} {'flagged':>8s} {'s/grain':>8s}  terms on (auto: per frame)")
+    for r in rows:
+        print(f"{r['effect']:26s} {r['way']:8s} {r['contacts']:8d} {r['solved_share']:7.1%} "
+              f"{r['median_error']:8.2%} {r['p95_error']:8.2%} {r['flagged_share']:8.1%} "
+              f"{r['seconds_per_grain']:8.3f}  {_terms(r) if r['way'] == 'auto' else ''}")
     write_json(Path(args.out), {"benchmark": "model mismatch", "rows": rows})
     print(f"wrote {args.out}")
 

@@ -252,32 +252,26 @@ def pegs_report(path: str, docs: Path, out: Path) -> None:
     walls = detect_walls(particle, scene)
     grains = detect_disks(particle, scene, walls=walls)
     contacts = find_contacts(grains, fringe, scene, walls=walls)
-    # A photograph has more than the model (illumination, JPEG, residual stress): the
-    # wrong-branch test is loosened to an RMS misfit of 0.25·i0.
-    options = solve.solve_options(scene, misfit=0.25)
-    g_out, c_out = solve.solve_frame(fringe, grains, contacts, scene, options=options)
+    g_out, c_out = solve.solve_frame(fringe, grains, contacts, scene, keep_model=True)
     seconds = time.process_time() - start
 
-    # The solved forces rendered through the fitted camera levels (as the fit sees them).
-    solved = c_out[c_out["solved"]]
-    light, _ = synth.render_light(g_out, solved[list(solved.columns)], scene,
-                                  fringe.shape, oversample=2)
-    i0 = float(np.nanmedian(g_out["i0"]))
-    bg = float(np.nanmedian(g_out["background"]))
-    model = Camera(background=bg, gain=i0, blur_px=scene.blur_px).optics(light)
+    # Each solved grain's fitted model (forces, levels and model terms) on its fitted pixels.
+    model = np.full(fringe.shape, np.nan)
     show = g_out["solved"].to_numpy()
-    yy, xx = np.mgrid[0:fringe.shape[0], 0:fringe.shape[1]]
-    mask = np.zeros(fringe.shape, bool)
+    for gid, ((r0, r1, c0, c1), patch) in g_out.attrs.get("model_patches", {}).items():
+        if show[g_out["id"].to_numpy() == gid].any():
+            view = model[r0:r1, c0:c1]
+            view[np.isfinite(patch)] = patch[np.isfinite(patch)]
+    mask = np.isfinite(model)
     per_grain = []
     for row in g_out.itertuples():
-        inside = np.hypot(xx - row.x_px, yy - row.y_px) < row.r_px - 2
-        rms = float(np.sqrt(np.mean((model[inside] - fringe[inside]) ** 2)))
-        if row.solved:
-            mask |= inside
         per_grain.append({"id": int(row.id), "flag": row.flag, "n_contacts": int(row.n_contacts),
-                          "fit_residual": float(row.residual), "model_rms": rms,
-                          "net_force_over_sum_fn": float(row.net_force), "cond": float(row.cond)})
-    model_shown = np.where(mask, model, np.nan)
+                          "fit_residual": float(row.residual), "misfit": float(row.misfit),
+                          "net_force_over_sum_fn": float(row.net_force), "cond": float(row.cond),
+                          "i0": float(row.i0), "background": float(row.background)})
+    model_shown = model
+    i0 = float(np.nanmedian(g_out["i0"]))
+    bg = float(np.nanmedian(g_out["background"]))
 
     docs.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), constrained_layout=True)
@@ -285,7 +279,8 @@ def pegs_report(path: str, docs: Path, out: Path) -> None:
     axes[0].set_title("photograph, green channel (dark field)")
     axes[1].imshow(model_shown, cmap="gray", vmin=0, vmax=1)
     axes[1].set_title("model of the solved forces (unflagged grains)")
-    im = axes[2].imshow(np.where(mask, model - fringe, np.nan), cmap="RdBu_r", vmin=-0.3, vmax=0.3)
+    im = axes[2].imshow(np.where(mask, model - fringe, np.nan), cmap="RdBu_r", vmin=-0.3,
+                        vmax=0.3)
     axes[2].set_title("model − photograph")
     fig.colorbar(im, ax=axes[2], shrink=0.8)
     for row in g_out[show].itertuples():
@@ -324,6 +319,7 @@ def pegs_report(path: str, docs: Path, out: Path) -> None:
     report = {"image": path, "grains": len(g_out), "solved": int(show.sum()),
               "contacts": int(c_out["contact_id"].nunique()),
               "cpu_seconds": seconds, "i0": i0, "background": bg,
+              "photometry": g_out.attrs.get("photometry", {}),
               "radius_offset_px": float(g_out["radius_offset_px"].iloc[0]), "per_grain": per_grain}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")

@@ -85,3 +85,44 @@ def test_missing_and_malformed_files(tmp_path):
         load_scene(write(tmp_path, "[scene\n"))
     with pytest.raises(ConfigError, match=r"\[\[size_classes\]\] is missing"):
         scene_from_dict({"scene": {"meters_per_pixel": 1.0}, "material": {"fringe_value": 1.0}})
+
+
+def test_solve_keys_replace_the_presets_values(tmp_path):
+    """Every [solve] threshold and model-term switch reaches the solver's options; a scene
+    without them gets the preset's documented defaults; the keys survive a round trip."""
+    from photoforce import solve
+
+    text = GOOD.replace("[walls]", "[solve]\nmisfit = 0.1\nmisfit_max = 0.3\n"
+                        "rescue_rounds = 1\nmax_saturated = 0.4\nresidual = \"off\"\n"
+                        "illumination = \"on\"\ngamma = 2.2\n\n[walls]")
+    scene = load_scene(write(tmp_path, text))
+    opts = solve.solve_options(scene)
+    assert (opts.misfit, opts.misfit_max, opts.rescue_rounds, opts.max_saturated) == (
+        0.1, 0.3, 1, 0.4)
+    assert (opts.residual, opts.illumination, opts.gamma) == ("off", "on", 2.2)
+    assert solve.solve_options(load_scene(write(tmp_path, GOOD))) == solve.solve_options(
+        "balanced")
+    assert load_scene(write(tmp_path, scene.to_toml())) == scene
+
+
+@pytest.mark.parametrize("polariscope", ["dark", "bright", "plane-dark", "plane-bright"])
+def test_every_polariscope_loads(tmp_path, polariscope):
+    text = GOOD.replace("friction = 0.5", f"friction = 0.5\npolariscope = \"{polariscope}\"")
+    assert load_scene(write(tmp_path, text)).polariscope == polariscope
+
+
+@pytest.mark.parametrize("line, message", [
+    ("misfit = 0", r"solve\.misfit must be in \[1e-06, 1\]"),
+    ("misfit_noise = 0.5", r"solve\.misfit_noise must be >= 1"),
+    ("rescue_rounds = 1.5", r"solve\.rescue_rounds must be int"),
+    ('residual = "maybe"', r"solve\.residual must be one of auto, on, off"),
+    ("gamma = -2.2", r"solve\.gamma must be > 0"),
+    ("gamma = 40.0", r"solve\.gamma must be <= 10"),
+    ("misfit_floor = 0.3\nmisfit_max = 0.2", r"solve\.misfit_floor must be <= misfit_max"),
+    ("misfti = 0.1", r"solve\.misfti is not a known key"),
+])
+def test_bad_solve_keys_name_the_file_and_key(tmp_path, line, message):
+    path = write(tmp_path, GOOD.replace("[walls]", f"[solve]\n{line}\n\n[walls]"))
+    with pytest.raises(ConfigError, match=message) as err:
+        load_scene(path)
+    assert "\n" not in str(err.value)

@@ -7,9 +7,13 @@ import numpy as np
 import pandas as pd
 from test_detect import REAL_SCENE, match, packed_scene, real_frame
 
+from photoforce.camera import Camera
+from photoforce.config import Scene, SizeClass
 from photoforce.contacts import find_contacts
 from photoforce.detect import detect_disks, detect_walls
-from photoforce.photoelastic import fringe_number
+from photoforce.mismatch import Effects, render_mismatch
+from photoforce.photoelastic import force_from_fringes, fringe_number
+from photoforce.synth import render_frame
 from photoforce.tables import WALL, check_contacts
 
 DOCS = __import__("pathlib").Path(__file__).resolve().parents[1] / "docs"
@@ -46,7 +50,7 @@ def test_contacts_of_a_packing_f1():
     # whose fitted rims are as close as touching ones), the 1228-disk benchmark 0.998
     assert recall == 1.0 and 2 * precision * recall / (precision + recall) >= 0.99
     assert strong <= contact_keys(found, id_map)  # every real contact is a candidate
-    assert found.attrs["g2_threshold"] > found.attrs["g2_noise"] > 0
+    assert found.attrs["lit_threshold"] > found.attrs["noise"] > 0
     # near misses stay in the table, invalid, with their evidence
     limit = found.attrs["gap_limit_px"]
     assert found.attrs["gap_touching_px"] < limit < found.attrs["gap_touching_px"] + 0.5
@@ -65,6 +69,53 @@ def test_unloaded_scene_has_no_valid_contact():
     dark = dark + np.random.default_rng(0).integers(0, 3, dark.shape).astype(dark.dtype)
     found = find_contacts(grains, dark, scene)
     assert len(found) > 0 and not found.valid.any()
+
+
+def chain_scene(fringes, polariscope, radius=40.0):
+    """Disks 0–1–2 in a row squeezed by walls with a force of ``fringes`` fringes (each
+    contact), and disk 3 resting on disk 1 with no force: scene, grains, contacts, shape."""
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, blur_px=0.7, walls=False,
+                  polariscope=polariscope, size_classes=(SizeClass("disk", radius),))
+    m = 1.5 * radius
+    x = np.array([m, m + 2 * radius, m + 4 * radius, m + 2 * radius])
+    y = np.array([m + 2 * radius] * 3 + [m])
+    grains = pd.DataFrame({"id": range(4), "x": x * 1e-4, "y": y * 1e-4, "r": radius * 1e-4})
+    f = float(force_from_fringes(fringes, 2 * radius * 1e-4, 200.0))
+    rows = [(0, 0, -1, "left", np.pi, f), (1, 0, 1, "", 0.0, f), (1, 1, 0, "", np.pi, f),
+            (2, 1, 2, "", 0.0, f), (2, 2, 1, "", np.pi, f), (3, 2, -1, "right", 0.0, f),
+            (4, 1, 3, "", -np.pi / 2, 0.0), (4, 3, 1, "", np.pi / 2, 0.0)]
+    contacts = pd.DataFrame(rows, columns=["contact_id", "i", "j", "wall", "beta", "f_n"])
+    return scene, grains, contacts.assign(f_t=0.0), (int(m + 3.5 * radius), int(2 * m + 4 * radius))
+
+
+def test_contact_evidence_does_not_fall_with_load():
+    """0.1 to 20 fringes at a contact, dark and bright field, rendered by synth (the solver's
+    model) and by the mismatch renderer (gamma, source bandwidth, JPEG, wider blur): the lit
+    share of the evidence square never falls with load and keeps the contact valid, where
+    G² peaks near one fringe and then falls (dense fringes wash out to I0/2)."""
+    loads = [0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 20.0]
+    for polariscope in ("dark", "bright"):
+        for render in ("synth", "mismatch"):
+            lit, g2 = [], []
+            for load in loads:
+                scene, grains, contacts, shape = chain_scene(load, polariscope)
+                if render == "synth":
+                    frame = render_frame(grains, contacts, scene, shape, camera=Camera(), seed=1)
+                else:
+                    frame = render_mismatch(grains, contacts, scene, shape,
+                                            Effects(gamma=2.2, bandwidth=0.05, jpeg=90),
+                                            camera=Camera(blur_px=1.0), seed=1)
+                found = find_contacts(frame.grains, frame.fringe, scene)
+                loaded = found[(found.i == 1) & (found.j == 2)].iloc[0]
+                idle = found[(found.i == 1) & (found.j == 3)].iloc[0]  # no force: never valid
+                assert loaded.valid == (load > 0) and not idle.valid, (polariscope, render, load)
+                assert idle.lit_j < 0.5 * scene.detect.contact_share  # the idle side: dark
+                lit.append(loaded.lit_i)
+                g2.append(loaded.g2_i)
+            lit = np.array(lit)
+            assert lit[0] == 0.0 and (lit[1:] >= scene.detect.contact_share).all()
+            assert (np.diff(lit) >= -0.05).all(), (polariscope, render, lit)
+            assert g2[-1] < np.max(g2) / 3, (polariscope, render, g2)  # why G² is not the test
 
 
 def draw_overlay(rgb: np.ndarray, grains: pd.DataFrame, contacts: pd.DataFrame, walls):

@@ -5,8 +5,12 @@ import os
 import signal
 import sys
 
+import pandas as pd
 import pytest
 
+from photoforce import packing, synth
+from photoforce.camera import Camera
+from photoforce.config import Scene, SizeClass
 from photoforce.errors import InputError, WorkerError
 from photoforce.executor import (
     DaskExecutor,
@@ -14,6 +18,7 @@ from photoforce.executor import (
     SerialExecutor,
     make_executor,
 )
+from photoforce.solve import solve_frame, solve_options
 
 
 def _work(x):
@@ -57,6 +62,12 @@ def test_dask_executor_needs_distributed_or_runs():
     with LocalCluster(n_workers=1, processes=False) as cluster, Client(cluster) as client:
         executor = DaskExecutor(client)
         assert executor.map(_work, [1.0, 2.0]) == [_work(1.0), _work(2.0)]
+        seen = []
+        items = [0.1 * k for k in range(11)]
+        chunked = DaskExecutor(client, chunksize=3)
+        assert chunked.map(_work, items, progress=seen.append) == SerialExecutor().map(_work,
+                                                                                       items)
+        assert sorted(seen) == [2, 3, 3, 3] and chunked.map(_work, []) == []
 
 
 def _die(x):
@@ -84,3 +95,52 @@ def _parent_death_signal(_):
 def test_workers_end_with_their_parent():
     with ProcessExecutor(1) as pool:
         assert pool.map(_parent_death_signal, [0]) == [signal.SIGTERM]
+
+
+def test_chunks_keep_order_and_report_every_item():
+    items = list(range(53))
+    seen = []
+    with ProcessExecutor(2) as pool:  # default chunks: 53 // 32 = 1 item each
+        assert pool.map(_work, items, progress=seen.append) == SerialExecutor().map(_work, items)
+    assert sum(seen) == len(items)
+
+
+@pytest.fixture(scope="module")
+def small_frame():
+    """A 14-grain walled frictional frame through the realistic camera, and its scene."""
+    pack = packing.jammed_packing(14, 1e-3, friction=0.5, walls=True, seed=2)
+    grains, contacts, info = packing.packing_to_scene(
+        pack, radius_px_small=16, meters_per_pixel=1e-4, fringe_value=200.0, mean_fringes=1.0)
+    camera = Camera()
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5,
+                  blur_px=camera.blur_px, size_classes=(SizeClass("s", 16.0),))
+    frame = synth.render_frame(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                               camera=camera, seed=4, walls_px=info["walls_px"])
+    geometry = frame.contacts.drop(columns=["f_n", "f_t"])
+    return frame.fringe / camera.full_scale, frame.grains, geometry, scene
+
+
+def _solve_on(frame, executor):
+    image, grains, geometry, scene = frame
+    # levels calibrated on the frame, no radius-offset grid: the test's time is the fits'
+    return solve_frame(image, grains, geometry, scene, executor=executor,
+                       options=solve_options(scene, radius_range=0.0))
+
+
+def test_a_frame_solves_identically_on_every_executor(small_frame):
+    serial_grains, serial_contacts = _solve_on(small_frame, "serial")
+    assert serial_contacts["solved"].any()
+    runs = []
+    with ProcessExecutor(2, chunksize=3) as pool:
+        runs.append(_solve_on(small_frame, pool))
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        pass
+    else:  # two worker processes, as a real cluster
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            runs.append(_solve_on(small_frame, DaskExecutor(client, chunksize=2)))
+    for grains, contacts in runs:
+        pd.testing.assert_frame_equal(grains, serial_grains, check_exact=True)
+        pd.testing.assert_frame_equal(contacts, serial_contacts, check_exact=True)

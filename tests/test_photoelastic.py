@@ -141,3 +141,90 @@ def test_reference_points(shared_data):
 def test_bad_polariscope_is_a_clear_error():
     with pytest.raises(ValueError, match="polariscope"):
         pe.intensity_from_order([0.1], "crossed")
+
+
+def test_visibility_is_the_spectrum_average_of_sin2():
+    """½(1 − cos 2πN e^{−2(πNw)²}) is the Gaussian average of sin²(πN(1 − w s)) (exact for
+    the linearised phase), and within O(N w²) of the average of sin²(πN λ0/λ)."""
+    s, ws = np.polynomial.hermite_e.hermegauss(80)
+    ws = ws / ws.sum()
+    order, w = np.linspace(0.0, 6.0, 61), 0.05
+    value, slope = pe.visibility(order, w)
+    linear = (np.sin(np.pi * order[:, None] * (1 - w * s[None, :])) ** 2) @ ws
+    np.testing.assert_allclose(value, linear, atol=1e-12)
+    keep = np.abs(s) < 5  # λ/λ0 = 1 + w s stays positive
+    true = (np.sin(np.pi * order[:, None] / (1 + w * s[None, keep])) ** 2) @ ws[keep]
+    assert np.max(np.abs(value - true)) < 2 * np.pi * order.max() * w**2
+    h = 1e-6
+    fd = (pe.visibility(order + h, w)[0] - pe.visibility(order - h, w)[0]) / (2 * h)
+    np.testing.assert_allclose(slope, fd, atol=1e-7)
+    plain, plain_slope = pe.visibility(order)
+    np.testing.assert_allclose(plain, np.sin(np.pi * order) ** 2, atol=1e-15)
+    np.testing.assert_allclose(plain_slope, np.pi * np.sin(2 * np.pi * order), atol=1e-12)
+
+
+def test_plane_polariscope_follows_the_isoclinic_formula():
+    """Plane dark field sin²(2φ) sin²(πN) with tan 2φ = 2σxy/(σxx − σyy), bright its
+    complement; outside the disks dark and bright as the polarizers are crossed or parallel."""
+    rng = np.random.default_rng(4)
+    beta, f_n, f_t = balanced_load(rng, 4)
+    pts = rng.uniform(-0.6 * R, 0.6 * R, (200, 2))
+    s = pe.stress_field(pts[:, 0], pts[:, 1], beta, f_n, f_t, R, T)
+    phi = 0.5 * np.arctan2(2 * s[:, 2], s[:, 0] - s[:, 1])
+    order = T * pe.principal_stress_difference(s) / FS
+    want = np.sin(2 * phi) ** 2 * np.sin(np.pi * order) ** 2
+    dark = pe.intensity(pts[:, 0], pts[:, 1], beta, f_n, f_t, R, FS, "plane-dark")
+    bright = pe.intensity(pts[:, 0], pts[:, 1], beta, f_n, f_t, R, FS, "plane-bright")
+    np.testing.assert_allclose(dark, want, atol=1e-12)
+    np.testing.assert_allclose(bright, 1 - want, atol=1e-12)
+    assert [pe.outside_light(p) for p in pe.POLARISCOPES] == [0.0, 1.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="stress direction"):
+        pe.intensity_from_order([0.1], "plane-dark")
+
+
+@pytest.mark.parametrize("polariscope", pe.POLARISCOPES)
+def test_partials_with_bandwidth_and_leak_against_finite_differences(polariscope):
+    rng = np.random.default_rng(6)
+    beta, f_n, f_t = balanced_load(rng, 3)
+    pts = rng.uniform(-0.6 * R, 0.6 * R, (300, 2))
+    a_mat, b_mat = pe.difference_basis(pts[:, 0], pts[:, 1], beta, R)
+    theta = 3 * pe.pack_forces(f_n, f_t)
+    kw = dict(polariscope=polariscope, bandwidth=0.04, leak=0.05)
+    value, jac = pe.intensity_jacobian(a_mat, b_mat, theta, FS, i0=0.8, **kw)
+    leak_free = pe.intensity_jacobian(a_mat, b_mat, theta, FS, polariscope, 0.8, 0.04)[0]
+    dark = pe.outside_light(polariscope) == 0
+    expect = 0.8 * 0.05 + 0.95 * leak_free if dark else 0.8 - 0.95 * (0.8 - leak_free)
+    np.testing.assert_allclose(value, expect, atol=1e-12)
+    h = 1e-6
+    for p in range(theta.size):
+        step = np.zeros_like(theta)
+        step[p] = h
+        fd = (pe.intensity_jacobian(a_mat, b_mat, theta + step, FS, i0=0.8, **kw)[0]
+              - pe.intensity_jacobian(a_mat, b_mat, theta - step, FS, i0=0.8, **kw)[0]) / (2 * h)
+        assert np.max(np.abs(fd - jac[:, p])) <= 1e-6 * np.max(np.abs(jac[:, p]))
+
+
+def test_finite_contact_spreads_the_force_vector_over_an_arc():
+    """The spread basis is the sum of its quadrature nodes' point loads (each node's force
+    in its own frame), tends to the point load far from the contact and as the arc shrinks."""
+    rng = np.random.default_rng(9)
+    beta, f_n, f_t = balanced_load(rng, 3)
+    theta = pe.pack_forces(f_n, f_t)
+    pts = rng.uniform(-0.5 * R, 0.5 * R, (100, 2))
+    half = 0.08
+    a_mat, b_mat = pe.difference_basis(pts[:, 0], pts[:, 1], beta, R, half_angle=half)
+    k = np.arange(1, pe.ARC_NODES + 1) * np.pi / (pe.ARC_NODES + 1)
+    delta, w = half * np.cos(k), np.sin(k) ** 2 / np.sum(np.sin(k) ** 2)
+    nodes = (beta[:, None] + delta).ravel()
+    node_fn = (w * (f_n[:, None] * np.cos(delta) - f_t[:, None] * np.sin(delta))).ravel()
+    node_ft = (w * (f_n[:, None] * np.sin(delta) + f_t[:, None] * np.cos(delta))).ravel()
+    s = pe.stress_field(pts[:, 0], pts[:, 1], nodes, node_fn, node_ft, R, T)
+    np.testing.assert_allclose(a_mat @ theta, T * (s[:, 0] - s[:, 1]), rtol=1e-9,
+                               atol=1e-9 * np.abs(a_mat @ theta).max())
+    np.testing.assert_allclose(b_mat @ theta, T * s[:, 2], rtol=1e-9,
+                               atol=1e-9 * np.abs(b_mat @ theta).max())
+    point_a = pe.difference_basis(pts[:, 0], pts[:, 1], beta, R)[0] @ theta
+    # far field: the arc is a small correction, O((R·half/ρ)²) with ρ ≥ R/2
+    assert np.max(np.abs(a_mat @ theta - point_a)) < 0.05 * np.abs(point_a).max()
+    tiny = pe.difference_basis(pts[:, 0], pts[:, 1], beta, R, half_angle=1e-6)[0] @ theta
+    np.testing.assert_allclose(tiny, point_a, rtol=1e-6, atol=1e-9 * np.abs(point_a).max())

@@ -121,18 +121,20 @@ def test_gradient_map_minimum_is_near_the_true_load():
 
 
 def test_misfit_limit_follows_the_frame_noise():
-    """3× the frame's median misfit, clipped to [misfit_floor, misfit]; a fit above it is poor."""
+    """3× the frame's median misfit, clipped to [misfit_floor, misfit_max]; a fit above it is
+    poor."""
     opts = solve.solve_options("balanced")
 
     def fit(residual, flag=""):
         one = np.ones(1)
-        return solve.GrainFit(one, one, one, one, residual=residual, converged=True, flag=flag,
-                              gain=0.9, theta=np.ones(2))
+        return solve.GrainFit(one, one, one, one, residual=residual, misfit=residual / 0.9,
+                              converged=True, flag=flag, gain=0.9, theta=np.ones(2))
 
     noisy = [fit(0.9 * 0.011)] * 9 + [fit(0.9 * 0.05)]
     assert calibrate.misfit_limit(noisy, opts) == pytest.approx(0.033)
     assert calibrate.misfit_limit([fit(1e-6)] * 5, opts) == opts.misfit_floor
-    assert calibrate.misfit_limit([fit(0.04)] * 5, opts) == opts.misfit
+    assert calibrate.misfit_limit([fit(0.04)] * 5, opts) == pytest.approx(3 * 0.04 / 0.9)
+    assert calibrate.misfit_limit([fit(0.1)] * 5, opts) == opts.misfit_max
     poor = calibrate.mark_poor(fit(0.05, "not_converged"))
     assert poor.flag == "poor_fit,not_converged" and not poor.solved
 
@@ -249,8 +251,8 @@ def test_tiny_and_huge_disks(r_px):
 
 
 def test_presets_come_from_the_scene():
-    assert solve.solve_options(make_scene(preset="fast")).stride == 2
-    assert solve.solve_options("accurate").restarts > solve.solve_options("balanced").restarts
+    assert solve.solve_options(make_scene(preset="fast")) == solve.solve_options("fast")
+    assert solve.solve_options("accurate") != solve.solve_options("balanced")
     with pytest.raises(ValueError, match="preset"):
         solve.solve_options("best")
 

@@ -7,12 +7,14 @@ import pandas as pd
 
 from photoforce.config import Scene
 from photoforce.solve.grain import GrainFit
+from photoforce.solve.job import FrameModel
 from photoforce.solve.network import reconcile
 from photoforce.tables import WALL, force_vectors
 
 
 def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFrame,
-                 rows: list[np.ndarray], scene: Scene) -> tuple[pd.DataFrame, pd.DataFrame]:
+                 rows: list[np.ndarray], scene: Scene,
+                 model: FrameModel) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Assemble the output grain and contact tables from the fits.
 
     Parameters
@@ -27,6 +29,10 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
         Each grain's rows of ``contacts`` (positions).
     scene : Scene
         Friction (reconciliation).
+    model : FrameModel
+        The frame's calibrated model: its terms go into every grain row (and the
+        grain table's ``attrs["photometry"]``). Fits that kept their model patch put
+        it in ``attrs["model_patches"]``: {grain id: ((r0, r1, c0, c1), patch)}.
 
     Returns
     -------
@@ -54,8 +60,24 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     g["cond"] = [f.cond for f in fits]
     g["n_contacts"] = [len(r) for r in rows]
     g["n_pixels"] = [f.n_pixels for f in fits]
+    g["misfit"] = [f.misfit for f in fits]
     g["i0"] = [f.gain for f in fits]
     g["background"] = [f.background for f in fits]
+    g["gain_x"] = [f.gain_x for f in fits]
+    g["gain_y"] = [f.gain_y for f in fits]
+    g["residual_fringes"] = [f.residual_fringes for f in fits]
+    ph = model.photometry
+    g["model_terms"] = ",".join(ph.terms)
+    g["gamma"], g["bandwidth"], g["leak"] = ph.gamma, ph.bandwidth, ph.leak
+    g["blur_px"], g["contact_width_px"] = ph.blur(scene), ph.contact_px
+    g.attrs["photometry"] = {"terms": list(ph.terms), "gamma": ph.gamma,
+                             "bandwidth": ph.bandwidth, "leak": ph.leak,
+                             "blur_px": ph.blur(scene), "contact_width_px": ph.contact_px,
+                             "illumination": ph.illumination, "residual": ph.residual}
+    patches = {int(gid): (f.window, f.model) for gid, f in zip(g["id"], fits, strict=True)
+               if f.model is not None}
+    if patches:
+        g.attrs["model_patches"] = patches
     net = np.full(len(g), np.nan)
     vectors = force_vectors(c)
     for k, rr in enumerate(rows):

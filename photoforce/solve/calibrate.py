@@ -30,6 +30,10 @@ RADIUS_FINE_WIDTH = 0.25  # the refinement's grid is a quarter as wide ...
 RADIUS_FINE = (-0.5, 0.0, 0.5)  # ... at these offsets about the first vertex (× width × range)
 RADIUS_REFIT_ITER = 10  # LM iterations of a refit at one offset: only the misfit's change matters
 RADIUS_REFIT_FTOL = 1e-5  # and their tolerance, looser than a full fit's
+GAP_BAND_PX = (2.0, 6.0)  # the gaps are read this far outside the calibration grains' rims ...
+GAP_CLEAR_PX = 1.0  # ... and at least this far from every disk
+LEAK_SIGMAS = 2.0  # a disk floor brighter than the gaps by this many pixel noises is a leak
+MAD_SIGMA = 1.4826  # median absolute deviation → standard deviation of a normal
 
 #: ``fit_at(delta, which, options, starts=None)``: the fits of the grains at positions
 #: ``which`` with every radius offset by ``delta`` (px), from ``starts[k]`` when given.
@@ -69,25 +73,54 @@ def calibration_order(image: np.ndarray, grains: pd.DataFrame, count: int) -> np
     return np.argsort(-g2)[:count]
 
 
-def calibrate_levels(fits: list[GrainFit]) -> tuple[float, float] | None:
-    """Frame (gain, background): medians over converged fits with fitted levels, or None."""
-    good = [f for f in fits if f.solved and f.converged and np.isfinite(f.gain)]
+def calibrate_levels(fits: list[GrainFit | None]) -> tuple[float, float] | None:
+    """Frame (gain, background): medians over converged fits with fitted levels (None
+    entries left out), or None."""
+    good = [f for f in fits if f is not None and f.theta is not None and f.converged
+            and np.isfinite(f.gain)]
     if not good:
         return None
     return float(np.median([f.gain for f in good])), float(np.median([f.background for f in good]))
 
 
+def gap_level(image: np.ndarray, grains: pd.DataFrame, which) -> tuple[float, float] | None:
+    """Level and noise (fractions of full scale) of the gaps beside the grains ``which``.
+
+    The pixels :data:`GAP_BAND_PX` outside their rims and :data:`GAP_CLEAR_PX` clear of
+    every disk: their median and robust standard deviation (:data:`MAD_SIGMA` × the
+    median absolute deviation); None with fewer than ten such pixels.
+    """
+    xyr = grains[["x_px", "y_px", "r_px"]].to_numpy(float)
+    values = []
+    for x, y, r in xyr[np.asarray(which, dtype=int)]:
+        (r0, r1, c0, c1), _ = grain_window(x, y, r, GAP_BAND_PX[1], image.shape)
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+        dist = np.hypot(cols - x, rows - y) - r
+        band = (dist >= GAP_BAND_PX[0]) & (dist <= GAP_BAND_PX[1])
+        near = (np.abs(xyr[:, 0] - x) < xyr[:, 2] + r + GAP_BAND_PX[1]) & (
+            np.abs(xyr[:, 1] - y) < xyr[:, 2] + r + GAP_BAND_PX[1])
+        for ox, oy, orad in xyr[near]:
+            band &= np.hypot(cols - ox, rows - oy) > orad + GAP_CLEAR_PX
+        values.append(image[r0:r1, c0:c1][band])
+    values = np.concatenate(values) if values else np.zeros(0)
+    if values.size < 10:
+        return None
+    level = float(np.median(values))
+    return level, MAD_SIGMA * float(np.median(np.abs(values - level)))
+
+
 def misfit_limit(fits: list[GrainFit], opts: SolveOptions) -> float:
     """RMS misfit (× gain) above which a fit in this frame is poor.
 
-    ``misfit_noise`` times the median misfit of the frame's solved, converged fits (the
-    image noise and model error), at least ``misfit_floor`` and at most ``misfit``
+    ``misfit_noise`` times the median misfit of the frame's converged fits (the image
+    noise and model error; the median is not moved by a minority of wrong branches), at
+    least ``misfit_floor`` and at most ``misfit_max``
     (see :class:`~photoforce.solve.options.SolveOptions`).
     """
-    seen = [f.residual / f.gain for f in fits if f.solved and f.converged and f.gain > 0]
+    seen = [f.misfit for f in fits if f.theta is not None and f.converged]
     if not seen:
         return opts.misfit
-    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor, opts.misfit))
+    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor, opts.misfit_max))
 
 
 def mark_poor(fit: GrainFit) -> GrainFit:
@@ -103,7 +136,8 @@ def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOpt
     A detector's radius bias (a dark rim shading moves the particle image's half level
     inward) shifts the contact points and so the Flamant field that dominates near
     them. The calibration grains whose misfit is below :data:`RADIUS_MISFIT_SLACK` ×
-    ``misfit`` are refitted from their forces with every radius offset by δ ∈
+    ``misfit`` (or ``misfit_noise`` × their median, up to ``misfit_max``) are refitted
+    from their forces with every radius offset by δ ∈
     ``opts.radius_range`` × :data:`RADIUS_GRID` (extended past an end holding the
     lowest); a parabola through the lowest median squared misfit and its neighbours,
     refined once on a grid :data:`RADIUS_FINE_WIDTH` as wide, gives δ.
@@ -126,8 +160,11 @@ def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOpt
     fits : list of GrainFit
         The calibration fits at δ (``fits`` as given for δ = 0).
     """
-    good = [k for k, f in zip(order, fits, strict=True)
-            if f.theta is not None and f.residual <= RADIUS_MISFIT_SLACK * opts.misfit * f.gain]
+    seen = [f.misfit for f in fits if f.theta is not None]
+    top = RADIUS_MISFIT_SLACK * opts.misfit
+    if seen:  # a frame the model describes less well: its own typical misfit, up to misfit_max
+        top = max(top, min(opts.misfit_noise * float(np.median(seen)), opts.misfit_max))
+    good = [k for k, f in zip(order, fits, strict=True) if f.theta is not None and f.misfit <= top]
     if len(good) < MIN_RADIUS_GRAINS:
         return 0.0, fits
     start = {k: (f.f_n, f.f_t) for k, f in zip(order, fits, strict=True)}
@@ -135,7 +172,7 @@ def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOpt
 
     def misfit(deltas):
         # from the grain's forces; only the misfit's change with δ matters
-        return np.array([np.median([(f.residual / f.gain) ** 2 if f.theta is not None
+        return np.array([np.median([f.misfit ** 2 if f.theta is not None
                                     else np.inf for f in fit_at(delta, good, refit, start)])
                          for delta in deltas])
 

@@ -19,179 +19,255 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from photoforce import photoelastic as pe
 from photoforce.config import Scene
 from photoforce.executor import Executor, make_executor
 from photoforce.solve.assemble import frame_tables
 from photoforce.solve.calibrate import (
+    LEAK_SIGMAS,
+    RADIUS_REFIT_FTOL,
+    RADIUS_REFIT_ITER,
     calibrate_levels,
     calibration_order,
     fit_radius_offset,
+    gap_level,
     mark_poor,
     misfit_limit,
 )
-from photoforce.solve.grain import GrainFit, solve_grain
-from photoforce.solve.model import WINDOW_MARGIN_PX, blur_half_width, grain_window, saturated_pixels
+from photoforce.solve.grain import RESCUE_GAIN, GrainFit
+from photoforce.solve.job import FrameJob, FrameModel
+from photoforce.solve.model import quantisation_noise, saturated_pixels
 from photoforce.solve.network import reconcile
 from photoforce.solve.options import SolveOptions, solve_options
+from photoforce.solve.photometry import DARK_FLOOR, MAX_LEAK, TERMS, Photometry, linearise
+from photoforce.solve.terms import (
+    GRAIN_TERMS,
+    SHARED_TERMS,
+    SRGB_GAMMA,
+    EvidenceItem,
+    grain_evidence,
+    light_field,
+    residual_weight,
+    select_terms,
+)
 from photoforce.tables import check_contacts, check_grains
-
-PATCH_SLACK_PX = 1  # a task's patch is a pixel wider than solve_grain's window: never clips it
-
-
-@dataclass
-class GrainTask:
-    """One grain's work item, small enough to ship to a worker.
-
-    Attributes
-    ----------
-    patch, saturated : numpy.ndarray
-        The grain's patch of the fringe image (fractions of full scale) and its
-        saturation mask.
-    x_px, y_px, r_px : float
-        The disk in patch coordinates (px).
-    beta : numpy.ndarray
-        Contact angles (rad).
-    edge : bool
-        Cut by a wall or the border.
-    offset : tuple of int
-        (row, col) of the patch in the frame.
-    scene, options, gain, background, keep_model, start
-        As for :func:`photoforce.solve.grain.solve_grain`.
-    """
-
-    patch: np.ndarray
-    saturated: np.ndarray
-    x_px: float
-    y_px: float
-    r_px: float
-    beta: np.ndarray
-    edge: bool
-    offset: tuple[int, int]
-    scene: Scene
-    options: SolveOptions
-    gain: float | None
-    background: float | None
-    keep_model: bool
-    start: tuple[np.ndarray, np.ndarray] | None = None
-
-
-def run_task(task: GrainTask) -> GrainFit:
-    """Fit one task's grain; its window is returned in frame coordinates."""
-    fit = solve_grain(task.patch, task.x_px, task.y_px, task.r_px, task.beta, task.scene,
-                      options=task.options, gain=task.gain, background=task.background,
-                      saturated=task.saturated, edge=task.edge, keep_model=task.keep_model,
-                      start=task.start)
-    if fit.window is not None:
-        r0, r1, c0, c1 = fit.window
-        dr, dc = task.offset
-        fit.window = (r0 + dr, r1 + dr, c0 + dc, c1 + dc)
-    return fit
-
-
-@dataclass(frozen=True)
-class _FrameJob:
-    """A frame's fixed inputs, which cut grain tasks and run them.
-
-    ``rows``: each grain's directed rows of ``contacts`` (positions); ``beta``: the
-    contacts' angles (rad); ``levels`` and the radius offset are arguments of
-    :meth:`tasks`, never state.
-    """
-
-    image: np.ndarray
-    saturated: np.ndarray
-    grains: pd.DataFrame
-    contacts: pd.DataFrame
-    rows: list[np.ndarray]
-    beta: np.ndarray
-    scene: Scene
-    keep_model: bool
-    runner: Executor
-
-    @classmethod
-    def of(cls, image, saturated, grains, contacts, scene, keep_model, runner) -> _FrameJob:
-        """The job of a frame (``contacts`` with a fresh 0…n−1 index)."""
-        rows_of = contacts.groupby("i").indices
-        rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
-        beta = contacts["beta"].to_numpy(dtype=float)
-        return cls(image, saturated, grains, contacts, rows, beta, scene, keep_model, runner)
-
-    def tasks(self, which, levels, options: SolveOptions, radius_offset: float,
-              starts=None) -> list[GrainTask]:
-        """Tasks of the grains at positions ``which``.
-
-        ``levels``: (gain, background) or None (fitted per grain); ``radius_offset`` (px)
-        is added to every radius; ``starts``: {position: (f_n, f_t)} to start from.
-        """
-        gain, background = levels or (None, None)
-        margin = blur_half_width(self.scene.blur_px) + WINDOW_MARGIN_PX + PATCH_SLACK_PX
-        has_edge = "edge" in self.grains.columns
-        out = []
-        for g in which:
-            row = self.grains.iloc[g]
-            r_px = float(row["r_px"]) + radius_offset
-            (r0, r1, c0, c1), _ = grain_window(row["x_px"], row["y_px"], r_px, margin,
-                                               self.image.shape)
-            out.append(GrainTask(
-                patch=self.image[r0:r1, c0:c1], saturated=self.saturated[r0:r1, c0:c1],
-                x_px=float(row["x_px"]) - c0, y_px=float(row["y_px"]) - r0,
-                r_px=r_px, beta=self.beta[self.rows[g]],
-                edge=bool(row["edge"]) if has_edge else False,
-                offset=(r0, c0), scene=self.scene, options=options, gain=gain,
-                background=background, keep_model=self.keep_model,
-                start=None if starts is None else starts.get(g),
-            ))
-        return out
-
-    def fit(self, tasks: list[GrainTask], progress=None) -> list[GrainFit]:
-        """Run the tasks on the executor; ``progress(n)`` as n more finish."""
-        return self.runner.map(run_task, tasks, progress=progress)
 
 
 @dataclass(frozen=True)
 class _Calibration:
     """What the calibration hands to the passes after it.
 
-    ``levels``: frame (gain, background) or None; ``radius_offset`` (px); ``seeds``:
-    {position: (f_n, f_t)} of the solved calibration grains; ``limit``: the first
-    poor-fit limit (× gain), from their noise.
+    ``model``: the frame's levels, radius offset, model terms and light field;
+    ``seeds``: {position: (f_n, f_t)} of the solved calibration grains; ``limit``: the
+    first poor-fit limit (× gain), from their noise; ``rescue``: False when the rescue
+    of a calibration grain found nothing better (a frame whose fits cannot reach their
+    limit fails fast: no rescue in the later passes).
     """
 
-    levels: tuple[float, float] | None
-    radius_offset: float
+    model: FrameModel
     seeds: dict
     limit: float
+    rescue: bool = True
 
 
-def _calibrate(job: _FrameJob, opts: SolveOptions, levels, count: int) -> _Calibration:
-    """Levels and radius offset fitted on the ``count`` grains with the most fringes.
+def _first_photometry(opts: SolveOptions) -> Photometry:
+    """The model before any term is fitted: a γ given by the scene, the rest at null."""
+    return Photometry(gamma=opts.gamma if opts.gamma is not None else 1.0)
 
-    Skipped (``levels`` kept, no offset, limit ``opts.misfit``) when the levels are
-    given and no radius offset is asked for.
+
+def _switches(opts: SolveOptions) -> dict[str, str]:
+    """Each term's switch; a γ given by the scene switches the response fit off."""
+    out = {t: getattr(opts, t) for t in (*SHARED_TERMS, *GRAIN_TERMS)}
+    if opts.gamma is not None:
+        out["response"] = "off"
+    return out
+
+
+@dataclass
+class _Calibrator:
+    """Fits and evidence of the frame's calibration grains (positions ``order``).
+
+    ``quick``: their options (no rescue); ``refit_opts``: short refits from known
+    forces; ``trusted``: which of them the model terms are judged on (None: all fitted);
+    ``rescued``: see :meth:`fit`.
     """
-    if levels is not None and not opts.radius_range > 0:
-        return _Calibration(levels, 0.0, {}, opts.misfit)
-    order = calibration_order(job.image, job.grains, count)
+
+    job: FrameJob
+    order: np.ndarray
+    quick: SolveOptions
+    refit_opts: SolveOptions
+    trusted: list[bool] | None = None
+    rescued: bool | None = None
+
+    def fit(self, model: FrameModel, rescue: SolveOptions) -> list[GrainFit]:
+        """The calibration grains fitted from their own starts under ``model``; where their
+        median misfit is above ``rescue.misfit`` (a frame the model describes badly:
+        its calibration must not rest on wrong branches), those above it are fitted again
+        with ``rescue``'s rescue.
+
+        The first of them (the most fringes) is the probe: only if its rescue lowers its
+        cost by :data:`~photoforce.solve.grain.RESCUE_GAIN` are the others rescued.
+        ``rescued`` records the probe's outcome (None: no rescue was tried), so that a
+        frame whose fits cannot reach their limit fails fast.
+        """
+        fits = self.job.fit(self.job.tasks(self.order, model, self.quick))
+        seen = [f.misfit for f in fits if f.theta is not None]
+        poor = [k for k, f in enumerate(fits) if f.theta is not None
+                and f.misfit > rescue.misfit]
+        if not (poor and rescue.rescue_rounds and np.median(seen) > rescue.misfit):
+            return fits
+        for batch in (poor[:1], poor[1:]):
+            again = self.job.fit(self.job.tasks(self.order[batch], model, rescue))
+            better = [new.cost < (1.0 - RESCUE_GAIN) * fits[k].cost
+                      for k, new in zip(batch, again, strict=True)]
+            for k, new, ok in zip(batch, again, better, strict=True):
+                fits[k] = new if ok else fits[k]
+            if batch and batch[0] == poor[0]:
+                self.rescued = bool(better[0])
+            if not self.rescued:
+                break
+        return fits
+
+    def refit(self, model: FrameModel, fits: list[GrainFit]) -> list[GrainFit]:
+        """The calibration grains refitted under ``model`` from the forces of ``fits``."""
+        starts = {k: (f.f_n, f.f_t) for k, f in zip(self.order, fits, strict=True)
+                  if f.theta is not None}
+        return self.job.fit(self.job.tasks(self.order, model, self.refit_opts, starts))
+
+    def gather(self, model: FrameModel, fits, shared=(), grain_terms=()) -> list:
+        """Each calibration grain's evidence (:func:`~photoforce.solve.terms.grain_evidence`),
+        None for the untrusted or unfitted."""
+        use = self.trusted or [True] * len(fits)
+        tasks = self.job.tasks(self.order, model, self.quick)
+        items = [EvidenceItem(t, f.params, shared, grain_terms) if ok and f.params is not None
+                 else None for t, f, ok in zip(tasks, fits, use, strict=True)]
+        found = iter(self.job.runner.map(grain_evidence, [i for i in items if i is not None]))
+        return [None if i is None else next(found) for i in items]
+
+    def typical_misfit(self, model: FrameModel, fits) -> float:
+        """Median over the calibration grains of the Box–Cox-normalised misfit per pixel
+        (unfitted grains count as infinite): compares fits under different responses."""
+        seen = [np.inf if e is None else e.rss / e.n for e in self.gather(model, fits)]
+        return float(np.median(seen))
+
+
+def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
+               bit_depth: int | None) -> _Calibration:
+    """Model terms, levels and radius offset fitted on the ``count`` grains with the most
+    fringes (:mod:`photoforce.solve.terms`, :mod:`photoforce.solve.calibrate`).
+
+    Calibration fits that miss by more than ``misfit`` are fitted again with the rescue.
+    Where the first fits (γ = 1, or the scene's γ) miss by more than ``misfit_max``, the
+    sRGB response (:data:`~photoforce.solve.terms.SRGB_GAMMA`) is tried as the
+    response's start. Skipped (``levels`` kept, no offset, no terms, limit
+    ``opts.misfit``) when the levels are given and neither a radius offset nor a model
+    term is asked for.
+    """
+    model = FrameModel(levels, 0.0, _first_photometry(opts))
+    switches = _switches(opts)
+    if levels is not None and not opts.radius_range > 0 and not any(
+            v == "on" for v in switches.values()):
+        return _Calibration(model, {}, opts.misfit)
     # Calibration only needs the grains that fit at once: no rescue here.
     quick = dataclasses.replace(opts, rescue_rounds=0)
-
-    def fit_at(delta, which, options, starts=None):
-        return job.fit(job.tasks(which, levels, options, delta, starts))
-
-    fits = fit_at(0.0, order, quick)
-    offset = 0.0
+    cal = _Calibrator(job, calibration_order(job.image, job.grains, count), quick,
+                      dataclasses.replace(quick, max_iter=RADIUS_REFIT_ITER,
+                                          ftol=RADIUS_REFIT_FTOL))
+    fits = cal.fit(model, opts)
+    seen = [f.misfit for f in fits if f.theta is not None]
+    if switches["response"] != "off" and (not seen or np.median(seen) > opts.misfit_max):
+        srgb = FrameModel(levels, 0.0, model.photometry.replace(gamma=SRGB_GAMMA))
+        srgb_fits = cal.fit(srgb, quick)  # which response to start from: no rescue needed
+        if cal.typical_misfit(srgb, srgb_fits) < cal.typical_misfit(model, fits):
+            model, fits = srgb, srgb_fits
     if opts.radius_range > 0:
-        offset, fits = fit_radius_offset(fit_at, order, fits, quick)
-    seeds = {k: (f.f_n, f.f_t) for k, f in zip(order, fits, strict=True) if f.solved}
-    # their noise: a first poor-fit limit
-    return _Calibration(levels or calibrate_levels(fits), offset, seeds, misfit_limit(fits, opts))
+        def fit_at(delta, which, options, starts=None):
+            moved = FrameModel(levels, delta, model.photometry)
+            return job.fit(job.tasks(which, moved, options, starts))
+
+        offset, fits = fit_radius_offset(fit_at, cal.order, fits, quick)
+        model = FrameModel(levels, offset, model.photometry)
+    r_px = float(np.median(job.grains["r_px"].to_numpy(float)[cal.order])) + model.radius_offset
+    cal.trusted = _trusted(fits, opts)
+    model, fits = select_terms(cal.refit, cal.gather, model, fits, switches, r_px, job.scene,
+                               quantisation_noise(bit_depth), _first_photometry(opts))
+    model = _with_priors(job, model, cal.order, fits, levels, _trusted(fits, opts), opts.leak)
+    seeds = {k: (f.f_n, f.f_t) for k, f in zip(cal.order, fits, strict=True) if f.solved}
+    # their noise: a first poor-fit limit; rescues that all failed here: none in the frame
+    return _Calibration(model, seeds, misfit_limit(fits, opts), cal.rescued is not False)
 
 
-def _main_pass(job: _FrameJob, cal: _Calibration, opts: SolveOptions,
+def _trusted(fits: list[GrainFit], opts: SolveOptions) -> list[bool]:
+    """The calibration fits that the model terms are judged on: fitted, and within
+    ``misfit_noise`` × their median misfit (a wrong fringe branch says nothing of the
+    camera)."""
+    seen = [f.misfit for f in fits if f.theta is not None]
+    if not seen:
+        return [False] * len(fits)
+    top = opts.misfit_noise * float(np.median(seen))
+    return [f.theta is not None and f.misfit <= top for f in fits]
+
+
+def _with_priors(job: FrameJob, model: FrameModel, order, fits, levels,
+                 trusted: list[bool], switch: str) -> FrameModel:
+    """The model with the frame's levels (``levels`` as given, else from the ``trusted``
+    calibration fits, with the leak, ``switch``: :func:`_with_leak`), and the priors of
+    the per-grain terms."""
+    ph = model.photometry
+    field = None
+    if ph.illumination:
+        xyr = job.grains[["x_px", "y_px", "r_px"]].to_numpy(float)[order]
+        field = light_field([f if ok else None for f, ok in zip(fits, trusted, strict=True)],
+                            xyr, job.image.shape)
+        if field is None:  # too few calibration grains for a field: levels per grain, free
+            ph = ph.replace(illumination=False, terms=tuple(t for t in ph.terms
+                                                             if t != "illumination"))
+    if ph.residual:
+        ph = ph.replace(residual_weight=residual_weight(
+            [f for f, ok in zip(fits, trusted, strict=True) if ok]))
+    if levels is not None:
+        return FrameModel(levels, model.radius_offset, ph, field)
+    found = calibrate_levels([f if ok else None for f, ok in zip(fits, trusted, strict=True)])
+    return _with_leak(job, FrameModel(found, model.radius_offset, ph, field), order, switch)
+
+
+def _with_leak(job: FrameJob, model: FrameModel, order, switch: str) -> FrameModel:
+    """The model with the dark field's leak ℓ, where the disks' fitted floor (the frame's
+    background) stands above the gaps beside the calibration grains by more than
+    :data:`~photoforce.solve.calibrate.LEAK_SIGMAS` pixel noises ("auto"; "on": any
+    floor above them).
+
+    The levels become the camera's: background = the gaps' level b_g, gain = g + (b − b_g),
+    ℓ = (b − b_g) / gain, so that inside a disk b_g + gain (ℓ + (1 − ℓ) S) = b + g S
+    as fitted, and only the light blurred across the rim changes. Frame-wide levels of
+    a dark field only: per-grain levels (illumination) and a bright field, whose
+    modulation alone the leak lowers, absorb it.
+    """
+    ph = model.photometry
+    if switch == "off" or model.levels is None or ph.illumination or pe.outside_light(
+            job.scene.polariscope):
+        return model
+    gap = gap_level(job.image, job.grains, order)
+    if gap is None:
+        return model
+    level = float(linearise(gap[0], ph.gamma))
+    noise = gap[1] * ph.gamma * max(gap[0], DARK_FLOOR) ** (ph.gamma - 1.0)
+    gain, background = model.levels
+    floor = background - level
+    if not floor > (LEAK_SIGMAS * noise if switch == "auto" else 0.0):
+        return model
+    leak = min(floor / (gain + floor), MAX_LEAK)
+    terms = tuple(t for t in TERMS if t in ph.terms or t == "leak")
+    return FrameModel((gain + floor, level), model.radius_offset,
+                      ph.replace(leak=leak, terms=terms), model.field)
+
+
+def _main_pass(job: FrameJob, cal: _Calibration, opts: SolveOptions,
                progress: Callable[[int, int], None] | None) -> list[GrainFit]:
-    """Every grain at the calibration's levels, offset and limit; calibration grains from
+    """Every grain under the calibration's model and limit; calibration grains from
     their fits. ``progress(done, total)`` as grains finish."""
-    tasks = job.tasks(range(len(job.grains)), cal.levels,
-                      dataclasses.replace(opts, misfit=cal.limit), cal.radius_offset, cal.seeds)
+    tasks = job.tasks(range(len(job.grains)), cal.model,
+                      dataclasses.replace(opts, misfit=cal.limit), cal.seeds)
     done = [0]
 
     def advance(n):
@@ -201,34 +277,35 @@ def _main_pass(job: _FrameJob, cal: _Calibration, opts: SolveOptions,
     return job.fit(tasks, progress=advance if progress else None)
 
 
-def _limit_refits(job: _FrameJob, fits: list[GrainFit], cal: _Calibration,
+def _limit_refits(job: FrameJob, fits: list[GrainFit], cal: _Calibration,
                   opts: SolveOptions) -> tuple[list[GrainFit], SolveOptions]:
     """The poor-fit limit lowered to the frame's noise; fits between it and the first
     limit refitted (with the rescue), those above it flagged.
 
     A misfit well above the frame's own noise is a wrong fringe branch. Returns the
-    fits and the options with the limit as ``misfit`` (as given if not lowered).
+    fits and the options with the limit as ``misfit`` (the first limit if not lowered).
     """
     limit = misfit_limit(fits, opts)
-    if not limit < opts.misfit:
-        return fits, opts
+    if not limit < cal.limit:
+        return fits, dataclasses.replace(opts, misfit=cal.limit)
     opts = dataclasses.replace(opts, misfit=limit)
     high = [k for k, f in enumerate(fits) if f.theta is not None
-            and limit * f.gain < f.residual <= cal.limit * f.gain]
-    refits = job.fit(job.tasks(high, cal.levels, opts, cal.radius_offset))
+            and limit < f.misfit <= cal.limit]
+    refits = job.fit(job.tasks(high, cal.model, opts))
     fits = list(fits)
     for k, new in zip(high, refits, strict=True):
         fits[k] = new if new.cost < fits[k].cost else fits[k]
-    return [mark_poor(f) if f.theta is not None and f.residual > limit * f.gain else f
+    return [mark_poor(f) if f.theta is not None and f.misfit > limit else f
             for f in fits], opts
 
 
-def _network_rounds(job: _FrameJob, fits: list[GrainFit], cal: _Calibration,
+def _network_rounds(job: FrameJob, fits: list[GrainFit], cal: _Calibration,
                     opts: SolveOptions) -> list[GrainFit]:
     """Up to ``opts.network_rounds`` rounds: poor fits restarted from their neighbours'
     reconciled forces (unknown ones at the median of the known), a refit kept if better.
 
-    Ends early when no fit is poor or no refit improved.
+    Ends early when no fit is poor or a round solved none of them: a fit that cannot
+    reach the limit is not retried.
     """
     fits = list(fits)
     scene = job.scene
@@ -245,12 +322,13 @@ def _network_rounds(job: _FrameJob, fits: list[GrainFit], cal: _Calibration,
             if known.any():  # else nothing from the network: the grain's own start
                 typical = np.median(f_n[rr][known])
                 starts[k] = (np.where(known, f_n[rr], typical), np.where(known, f_t[rr], 0.0))
-        retry = job.fit(job.tasks(poor, cal.levels, opts, cal.radius_offset, starts))
-        improved = False
-        for k, new in zip(poor, retry, strict=True):
+        retry = job.fit(job.tasks(list(starts), cal.model, opts, starts))
+        solved = False
+        for k, new in zip(starts, retry, strict=True):
             if new.cost < fits[k].cost:
-                fits[k], improved = new, True
-        if not improved:
+                fits[k] = new
+                solved |= new.solved
+        if not solved:
             break
     return fits
 
@@ -324,7 +402,8 @@ def solve_frame(
         grains above it are refitted with the rescue, and poor fits restart from their
         neighbours' reconciled forces (``network_rounds``).
     keep_model : bool
-        Keep each grain's fitted model patch (:attr:`GrainFit.model`).
+        Keep each grain's fitted model patch (:attr:`GrainFit.model`, in the image's
+        encoding) in ``grains_out.attrs["model_patches"]``: {id: (window, patch)}.
     progress : callable, optional
         ``progress(done, total)`` as grains finish their main-pass fit (a progress
         bar's hook: ``done`` of ``total = len(grains)``).
@@ -363,14 +442,16 @@ def solve_frame(
     own = not isinstance(executor, Executor)
     runner = make_executor(executor)
     try:
-        job = _FrameJob.of(image, sat, grains, contacts, scene, keep_model, runner)
+        job = FrameJob.of(image, sat, grains, contacts, scene, keep_model, runner)
         levels = None if gain is None or background is None else (gain, background)
-        cal = _calibrate(job, opts, levels, calibration_grains)
+        cal = _calibrate(job, opts, levels, calibration_grains, bit_depth)
+        if not cal.rescue:
+            opts = dataclasses.replace(opts, rescue_rounds=0)
         fits = _main_pass(job, cal, opts, progress)
         fits, opts = _limit_refits(job, fits, cal, opts)
         fits = _network_rounds(job, fits, cal, opts)
     finally:
         if own:
             runner.close()
-    return frame_tables(fits, _offset_radii(grains, cal.radius_offset, scene), contacts,
-                        job.rows, scene)
+    return frame_tables(fits, _offset_radii(grains, cal.model.radius_offset, scene), contacts,
+                        job.rows, scene, cal.model)

@@ -42,9 +42,20 @@ from photoforce.solve.model import (
 from photoforce.solve.network import balance_matrix
 from photoforce.solve.optimise import LMResult, levenberg_marquardt
 from photoforce.solve.options import SolveOptions, solve_options
+from photoforce.solve.photometry import (
+    RESIDUAL_COLUMNS,
+    Photometry,
+    encode,
+    linearise,
+    residual_basis,
+)
 from photoforce.solve.start import balanced_start, gradient_start, rescue_starts, scale_scan
 
 LEVEL_PERCENTILES = (1, 99)  # the data's dark and bright ends: robust start levels
+GAIN_RANGE_SHARE = 0.5  # a fitted gain is at least this share of the data's range between them:
+# no pixel is brighter than background + gain (noise aside), and a gain near 0 is a trap
+# in which the forces no longer move the model
+RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by this share
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
 
 
@@ -57,7 +68,9 @@ class GrainFit:
     f_n, f_t, f_n_err, f_t_err : numpy.ndarray
         Per contact: the forces and their standard errors (N).
     residual : float
-        RMS pixel residual (fractions of full scale).
+        RMS pixel residual (fractions of full scale, in the image's own encoding).
+    misfit : float
+        RMS pixel residual of the linear model, in units of the gain (the poor-fit test).
     converged : bool
         The LM run ended on its tolerance.
     cond : float
@@ -65,7 +78,13 @@ class GrainFit:
     flag : str
         "" or comma-separated reasons (see :func:`photoforce.solve.solve_frame`).
     gain, background : float
-        Levels used (fractions of full scale).
+        Levels used (fractions of full scale, linear).
+    gain_x, gain_y : float
+        The gain's gradient across the disk (gain change per radius along x, y; 0 unless
+        the illumination term is on).
+    residual_fringes : float
+        RMS fringe order of the fitted residual birefringence over the disk (0 unless
+        the residual term is on).
     n_pixels : int
         Pixels fitted.
     cost : float
@@ -75,6 +94,9 @@ class GrainFit:
         gradient over σ², nuisance gain and background profiled out) and the
         weighted balance rows over σ, which :func:`photoforce.solve.reconcile`
         combines across the network; θ is None for an unsolvable grain.
+    params : numpy.ndarray or None
+        Every fitted parameter (θ, residual coefficients, levels) of
+        :class:`~photoforce.solve.model.GrainProblem`.
     model : numpy.ndarray or None
         The fitted model patch (NaN off the fitted pixels) when asked for.
     window : tuple of int or None
@@ -86,14 +108,19 @@ class GrainFit:
     f_n_err: np.ndarray
     f_t_err: np.ndarray
     residual: float = np.nan
+    misfit: float = np.nan
     converged: bool = False
     cond: float = np.nan
     flag: str = ""
     gain: float = np.nan
     background: float = np.nan
+    gain_x: float = 0.0
+    gain_y: float = 0.0
+    residual_fringes: float = 0.0
     n_pixels: int = 0
     cost: float = np.nan
     theta: np.ndarray | None = None
+    params: np.ndarray | None = field(default=None, repr=False)
     information: np.ndarray | None = None
     gradient: np.ndarray | None = None
     balance_rows: np.ndarray | None = None
@@ -114,29 +141,64 @@ def unsolved(k: int, flag: str, n_pixels: int = 0, window=None) -> GrainFit:
 
 
 @dataclass(frozen=True)
-class _GrainFitting:
+class GrainFitting:
     """What one grain's fit works with once it is known to be solvable.
 
     ``problem`` is the full (sub-pixel) model on every fitted pixel, ``rough`` the
     pixel-centre model on the thinned ones (the same object when no polish follows);
-    ``levels``: start (gain, background); ``fixed``: whether they are calibrated.
+    ``levels``: start (gain, background); ``start_levels``: the start of the fitted
+    level parameters (empty when calibrated); ``raw``: the image values at the fitted
+    pixels as recorded (before the response is undone); ``patch``, ``cx``, ``cy``,
+    ``sample``: the patch as recorded, the disk centre in it (px) and the fitted pixels.
     """
 
     problem: GrainProblem
     rough: GrainProblem
     levels: tuple[float, float]
-    fixed: bool
+    start_levels: np.ndarray
+    raw: np.ndarray
+    photometry: Photometry
     beta: np.ndarray
     r_px: float
     scene: Scene
     opts: SolveOptions
     window: tuple[int, int, int, int]
     keep_model: bool
+    patch: np.ndarray
+    cx: float
+    cy: float
+    sample: np.ndarray
 
     @property
     def polish(self) -> bool:
         """The pixel-centre fit is followed by one on the full model."""
         return self.rough is not self.problem
+
+    def start(self, theta: np.ndarray) -> np.ndarray:
+        """LM parameters from forces θ (N): residual coefficients 0, the start levels."""
+        extra = np.zeros(self.problem.n_basis - self.problem.m)
+        return np.concatenate((theta, extra, self.start_levels))
+
+    def run(self, problem: GrainProblem, p, max_iter: int, ftol: float) -> LMResult:
+        """LM on ``problem`` from ``p`` with the scene's cone and the problem's level bound."""
+        return levenberg_marquardt(problem, p, self.scene.friction, self.scene.frictionless,
+                                   max_iter, ftol, bound=problem.bound)
+
+    def variant(self, photometry: Photometry, oversample: int | None = None) -> GrainProblem:
+        """The problem on the same pixels under other model terms (same levels model).
+
+        The data follow the response (γ); the priors are left out; ``oversample``: the
+        model's sub-pixel samples (default: the fit's).
+        """
+        scene = self.scene
+        if photometry.blur_px is not None:
+            scene = scene.replace(blur_px=photometry.blur_px)
+        model = GrainModel(self.patch.shape, self.cx, self.cy, self.r_px, self.beta, self.sample,
+                           scene=scene, oversample=oversample or self.opts.oversample,
+                           frictionless=scene.frictionless, photometry=photometry)
+        base = self.problem
+        return GrainProblem(model, linearise(self.raw, photometry.gamma), base.balance,
+                            base.fixed, tilt=base.n_levels == 4)
 
 
 def solve_grain(
@@ -155,6 +217,8 @@ def solve_grain(
     edge: bool = False,
     keep_model: bool = False,
     start: tuple[np.ndarray, np.ndarray] | None = None,
+    photometry: Photometry | None = None,
+    level_prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> GrainFit:
     """Fit the contact forces (N) of one grain at (x_px, y_px), radius r_px, in ``image``.
 
@@ -172,7 +236,9 @@ def solve_grain(
     options : SolveOptions or str, optional
         Default: the scene's preset.
     gain, background : float, optional
-        The camera's calibrated levels (fractions of full scale); fitted when None.
+        The camera's calibrated levels (fractions of full scale, linear); fitted when
+        None. With ``photometry.illumination`` they are only the start of the grain's
+        own levels.
     saturated : numpy.ndarray, optional
         Bool mask of clipped pixels, the shape of ``image``.
     bit_depth : int, optional
@@ -182,31 +248,37 @@ def solve_grain(
     edge : bool
         The grain is known to be cut by a wall or border (flagged, unsolved).
     keep_model : bool
-        Store the fitted model patch (NaN off the fitted pixels).
+        Store the fitted model patch (NaN off the fitted pixels), in the image's encoding.
     start : tuple of numpy.ndarray, optional
         (f_n, f_t) per contact (N) to start from instead of the gradient-map start
         (NaN entries: 0, then the load balanced; no rescue).
+    photometry : Photometry, optional
+        The frame's model terms (:mod:`photoforce.solve.photometry`); default none.
+    level_prior : tuple of numpy.ndarray, optional
+        With ``photometry.illumination``: (mean, weight) of rows that pull (gain,
+        background, g_x, g_y) towards the frame's light field
+        (:class:`~photoforce.solve.model.GrainProblem`).
 
     Returns
     -------
     GrainFit
     """
-    opts = solve_options(scene if options is None else options)
-    beta = np.atleast_1d(np.asarray(beta, dtype=float))
-    prepared = _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge)
-    if isinstance(prepared, GrainFit):
-        return prepared
-    patch, cx, cy, sample, window = prepared
-    fitting = _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, gain, background,
-                       window, keep_model)
+    fitting = grain_fitting(image, x_px, y_px, r_px, beta, scene, options=options, gain=gain,
+                            background=background, saturated=saturated, bit_depth=bit_depth,
+                            edge=edge, keep_model=keep_model, photometry=photometry,
+                            level_prior=level_prior)
+    if isinstance(fitting, GrainFit):
+        return fitting
+    scene, opts, beta, r_px = fitting.scene, fitting.opts, fitting.beta, fitting.r_px
     if start is not None:
         theta = (np.asarray(start[0], float) if scene.frictionless
                  else pe.pack_forces(*start))
         starts = [balanced_start(np.nan_to_num(theta), beta, scene.friction,
                                  scene.frictionless)]
         return _finish(_fit_from(fitting, starts), fitting)
-    gmap, gmap_fit = gradient_start(patch, cx, cy, r_px, beta, scene, opts, fitting.levels,
-                                    scene.frictionless)
+    linear = linearise(fitting.patch, fitting.photometry.gamma)
+    gmap, gmap_fit = gradient_start(linear, fitting.cx, fitting.cy, r_px, beta, scene, opts,
+                                    fitting.levels, scene.frictionless)
     starts = [balanced_start(gmap_fit, beta, scene.friction, scene.frictionless)]
     if opts.restarts > 1:  # minima of a scale scan along the start
         starts += scale_scan(fitting.rough.model, fitting.rough.data, starts[0],
@@ -215,21 +287,45 @@ def solve_grain(
     if opts.rescue_rounds and fitting.problem.misfit(best) > opts.misfit:
         for rescue in rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, scene.frictionless):
             if rescue:
-                best = min(best, _fit_from(fitting, rescue), key=lambda run: run.cost)
+                best = min(best, _fit_from(fitting, rescue, beat=best), key=lambda run: run.cost)
             if fitting.problem.misfit(best) <= opts.misfit:
                 break
     return _finish(best, fitting)
 
 
-def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge):
+def grain_fitting(image, x_px, y_px, r_px, beta, scene: Scene, *, options=None, gain=None,
+                  background=None, saturated=None, bit_depth=None, edge=False,
+                  keep_model=False, photometry: Photometry | None = None,
+                  level_prior=None, rough: bool = True) -> GrainFitting | GrainFit:
+    """A grain's fitting problems (arguments as for :func:`solve_grain`), or the unsolved fit
+    (no_contacts, edge, one_contact, saturated, too_few_pixels) that says why there are none.
+
+    ``rough`` False: no pixel-centre problem (the full one in its place).
+    """
+    opts = solve_options(scene if options is None else options)
+    photometry = photometry or Photometry()
+    if photometry.blur_px is not None:  # the frame's fitted blur
+        scene = scene.replace(blur_px=photometry.blur_px)
+    beta = np.atleast_1d(np.asarray(beta, dtype=float))
+    prepared = _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge,
+                        photometry)
+    if isinstance(prepared, GrainFit):
+        return prepared
+    patch, cx, cy, sample, window = prepared
+    return _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, (gain, background), window,
+                    keep_model, photometry, level_prior, rough)
+
+
+def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge, photometry):
     """The grain's patch and fitted pixels, or the unsolved fit that says why there are none.
 
     Returns
     -------
     GrainFit or tuple
         An unsolved fit (no_contacts, edge, one_contact, saturated, too_few_pixels), or
-        (patch, cx, cy, sample, window): the patch (fractions of full scale), the disk
-        centre in it (px), the bool mask of the fitted pixels and (r0, r1, c0, c1).
+        (patch, cx, cy, sample, window): the patch (fractions of full scale, as
+        recorded), the disk centre in it (px), the bool mask of the fitted pixels and
+        (r0, r1, c0, c1).
     """
     margin = blur_half_width(scene.blur_px) + WINDOW_MARGIN_PX
     window, clipped = grain_window(x_px, y_px, r_px, margin, image.shape)
@@ -245,141 +341,192 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     cx, cy = x_px - c0, y_px - r0
     clip = None if saturated is None else np.asarray(saturated)[r0:r1, c0:c1]
     sat = saturated_pixels(patch, clip, bit_depth)
-    full = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True)
+    widen = _contact_widening(photometry, opts, r_px)
+    full = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True, widen_px=widen)
     n_full = int(full.sum())
     if n_full and sat[full].mean() > opts.max_saturated:
         return unsolved(k, "saturated", n_full, window)
-    sample = sample_mask(patch.shape, cx, cy, r_px, beta, opts, excluded=sat)
+    sample = sample_mask(patch.shape, cx, cy, r_px, beta, opts, excluded=sat, widen_px=widen)
     n_pix = int(sample.sum())
-    if n_pix < _fewest_pixels(opts, k, scene.frictionless):
+    if n_pix < _fewest_pixels(opts, k, scene.frictionless, photometry):
         return unsolved(k, "too_few_pixels", n_pix, window)
     return patch, cx, cy, sample, window
 
 
-def _fewest_pixels(opts: SolveOptions, k: int, frictionless: bool) -> int:
-    """Fewest pixels a fit of ``k`` contacts needs: ``min_pixels``, and 2m + 2 for m unknowns."""
+def _contact_widening(photometry: Photometry, opts: SolveOptions, r_px: float) -> float:
+    """Extra radius (px) of the contact discs for a contact of finite width: the disc
+    reaches the arc's half width past ``max(contact_px, contact_frac·r)``."""
+    return max(0.5 * photometry.contact_px - max(opts.contact_px, opts.contact_frac * r_px), 0.0)
+
+
+def _fewest_pixels(opts: SolveOptions, k: int, frictionless: bool,
+                   photometry: Photometry | None = None) -> int:
+    """Fewest pixels a fit of ``k`` contacts needs: ``min_pixels``, and 2p + 2 for p unknowns."""
     m = k if frictionless else 2 * k
+    if photometry is not None:
+        m += (RESIDUAL_COLUMNS if photometry.residual else 0) + (
+            2 if photometry.illumination else 0)
     return max(opts.min_pixels, 2 * m + 2)
 
 
-def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, gain, background, window,
-             keep_model) -> _GrainFitting:
+def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep_model,
+             photometry, level_prior, rough=True) -> GrainFitting:
     """The full and pixel-centre problems of a solvable grain, and its start levels.
 
     Search and screening run on the pixel-centre model (4× cheaper) on every
     ``coarse_stride``-th row and column of the fitted pixels, the polish on the full one.
     """
     frictionless = scene.frictionless
-    model = GrainModel(patch.shape, cx, cy, r_px, beta, sample, scene=scene,
-                       oversample=opts.oversample, frictionless=frictionless)
-    data = patch.ravel()[model.sample_idx]
+    build = dict(scene=scene, frictionless=frictionless, photometry=photometry)
+    model = GrainModel(patch.shape, cx, cy, r_px, beta, sample, oversample=opts.oversample,
+                       **build)
+    raw = patch.ravel()[model.sample_idx]
+    data = linearise(raw, photometry.gamma)
     rows, cols = np.divmod(model.sample_idx, patch.shape[1])
     step = max(opts.coarse_stride, 1)
     thin = (rows % step == 0) & (cols % step == 0)
-    if thin.sum() < _fewest_pixels(opts, beta.size, frictionless):
+    if thin.sum() < _fewest_pixels(opts, beta.size, frictionless, photometry):
         thin[:] = True
-    if opts.oversample == 1 and thin.all():
+    if not rough or opts.oversample == 1 and thin.all():
         coarse = model
     else:
         sub = np.zeros(patch.size, bool)
         sub[model.sample_idx[thin]] = True
         coarse = GrainModel(patch.shape, cx, cy, r_px, beta, sub.reshape(patch.shape),
-                            scene=scene, oversample=1, frictionless=frictionless)
+                            oversample=1, **build)
     f_1 = one_fringe_force(r_px, scene)
     n_pix = data.size
     balance = balance_matrix(beta, frictionless) * (opts.balance_weight * np.sqrt(n_pix) / f_1)
-    fixed = None if gain is None or background is None else (float(gain), float(background))
-    problem = GrainProblem(model, data, balance, fixed)
-    if coarse is model:
-        rough = problem
-    else:
-        rough = GrainProblem(coarse, data[thin], balance * np.sqrt(thin.mean()), fixed)
-    if fixed is None:
-        lo, hi = np.percentile(data, LEVEL_PERCENTILES)
-        levels = (max(hi - lo, MIN_START_GAIN), lo)
-    else:
-        levels = fixed
-    return _GrainFitting(problem, rough, levels, fixed is not None, beta, r_px, scene, opts,
-                         window, keep_model)
+    given_levels = None if given[0] is None or given[1] is None else (float(given[0]),
+                                                                      float(given[1]))
+    tilt = photometry.illumination
+    fixed = None if tilt else given_levels
+    lo, hi = np.percentile(data, LEVEL_PERCENTILES)
+    levels = (max(hi - lo, MIN_START_GAIN), lo) if given_levels is None else given_levels
+
+    def problem(m, values, rows_scale):
+        prior = None if level_prior is None else (level_prior[0], level_prior[1] * rows_scale)
+        return GrainProblem(m, values, balance * rows_scale, fixed, tilt=tilt, level_prior=prior,
+                            residual_weight=photometry.residual_weight * rows_scale,
+                            min_gain=GAIN_RANGE_SHARE * (hi - lo))
+
+    full = problem(model, data, 1.0)
+    rough = full if coarse is model else problem(coarse, data[thin], np.sqrt(thin.mean()))
+    start_levels = (np.zeros(0) if fixed is not None
+                    else np.array([*levels, 0.0, 0.0][: full.n_levels]))
+    return GrainFitting(full, rough, levels, start_levels, raw, photometry, beta, r_px, scene,
+                        opts, window, keep_model, patch, cx, cy, sample)
 
 
-def _descend(fitting: _GrainFitting, starts, ftol: float) -> LMResult:
+def _descend(fitting: GrainFitting, starts, ftol: float) -> LMResult:
     """Short LM runs on the pixel-centre problem from every start, the best one continued.
 
     ``ftol``: the continuation's tolerance (looser than ``opts.ftol`` when a polish on
     the full model follows); one start alone runs to convergence at once.
     """
-    opts, scene, problem = fitting.opts, fitting.scene, fitting.rough
+    opts, problem = fitting.opts, fitting.rough
     single = len(starts) == 1
-    runs = [levenberg_marquardt(problem,
-                                s if fitting.fixed else np.concatenate((s, fitting.levels)),
-                                scene.friction, scene.frictionless,
-                                opts.max_iter if single else opts.screen_iter,
-                                ftol if single else opts.ftol) for s in starts]
+    runs = [fitting.run(problem, fitting.start(s), opts.max_iter if single else opts.screen_iter,
+                        ftol if single else opts.ftol) for s in starts]
     best = min(runs, key=lambda run: run.cost)
     if not best.converged:
-        best = levenberg_marquardt(problem, best.p, scene.friction, scene.frictionless,
-                                   opts.max_iter, ftol)
+        best = fitting.run(problem, best.p, opts.max_iter, ftol)
     return best
 
 
-def _fit_from(fitting: _GrainFitting, starts) -> LMResult:
-    """The fit from ``starts``: screened on the pixel-centre model, polished on the full one."""
-    opts, scene = fitting.opts, fitting.scene
+def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None) -> LMResult:
+    """The fit from ``starts``: screened on the pixel-centre model, polished on the full one.
+
+    ``beat``: a fit already in hand (the rescue's); a start whose pixel-centre fit does
+    not improve on that fit's pixel-centre misfit (by :data:`RESCUE_GAIN`) is not
+    polished (its pixel-centre result is returned, never better than ``beat``): the
+    rescue of a fit that cannot succeed costs pixel-centre fits only.
+    """
+    opts = fitting.opts
     if not fitting.polish:
         return _descend(fitting, starts, opts.ftol)
     # The pixel-centre fit only has to land in the full model's basin: looser tolerance.
     best = _descend(fitting, starts, max(opts.ftol, opts.coarse_ftol))
-    return levenberg_marquardt(fitting.problem, best.p, scene.friction, scene.frictionless,
-                               opts.max_iter, opts.ftol)
+    if beat is not None:
+        r = fitting.rough(beat.p, jac=False)[0][: fitting.rough.data.size]
+        if best.cost - _prior_cost(fitting.rough, best) >= (1.0 - RESCUE_GAIN) * (r @ r):
+            return LMResult(best.p, np.inf, best.residual, best.jacobian, False)
+    return fitting.run(fitting.problem, best.p, opts.max_iter, opts.ftol)
 
 
-def _finish(run: LMResult, fitting: _GrainFitting) -> GrainFit:
+def _prior_cost(problem: GrainProblem, run: LMResult) -> float:
+    """The part of a run's cost that is not pixel rows (balance and priors)."""
+    r = run.residual[problem.data.size:]
+    return float(r @ r)
+
+
+def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
     """Errors, condition number, flags and the quadratic model of the pixel misfit at the fit."""
     problem, opts = fitting.problem, fitting.opts
     n, m, k = problem.data.size, problem.m, fitting.beta.size
+    n_bal = problem.balance.shape[0]
     r, j = run.residual, run.jacobian
     r_pix, j_pix = r[:n], j[:n]
+    # pixel and prior rows: the information on θ and the nuisance; balance rows apart
+    r_obs = np.concatenate((r_pix, r[n + n_bal:]))
+    j_obs = np.vstack((j_pix, j[n + n_bal:]))
     dof = max(n - j.shape[1], 1)
     var = max(r_pix @ r_pix / dof, 1e-300)
-    h_pix = j_pix.T @ j_pix / var
-    g_pix = j_pix.T @ r_pix / var
-    if j.shape[1] > m:  # profile out gain and background
-        h_tn = h_pix[:m, m:]
-        h_nn_inv = np.linalg.pinv(h_pix[m:, m:])
-        info = h_pix[:m, :m] - h_tn @ h_nn_inv @ h_tn.T
-        grad = g_pix[:m] - h_tn @ h_nn_inv @ g_pix[m:]
+    h_obs = j_obs.T @ j_obs / var
+    g_obs = j_obs.T @ r_obs / var
+    if j.shape[1] > m:  # profile out the nuisance: residual coefficients and levels
+        h_tn = h_obs[:m, m:]
+        h_nn_inv = np.linalg.pinv(h_obs[m:, m:])
+        info = h_obs[:m, :m] - h_tn @ h_nn_inv @ h_tn.T
+        grad = g_obs[:m] - h_tn @ h_nn_inv @ g_obs[m:]
     else:
-        info, grad = h_pix, g_pix
+        info, grad = h_obs, g_obs
     bal = problem.balance / np.sqrt(var)
     total = info + bal.T @ bal
     eig = np.linalg.eigvalsh(total)
     cond = float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 0 else np.inf
     err = np.sqrt(np.clip(np.diag(np.linalg.pinv(total)), 0, None))
     theta = run.p[:m]
-    gain, background = problem.scale(run.p)
+    gain, background, g_x, g_y = problem.levels(run.p)
     if fitting.scene.frictionless:
         f_n, f_t, f_n_err, f_t_err = theta, np.zeros(k), err, np.zeros(k)
     else:
         f_n, f_t, f_n_err, f_t_err = theta[0::2], theta[1::2], err[0::2], err[1::2]
+    misfit = float(np.sqrt(r_pix @ r_pix / n) / gain)
     flags = []
-    if np.sqrt(r_pix @ r_pix / n) > opts.misfit * gain:
+    if misfit > opts.misfit:
         flags.append("poor_fit")
     if not run.converged:
         flags.append("not_converged")
     if cond > opts.max_cond:
         flags.append("ill_conditioned")
+    model = problem.pixels(run.p, jac=False)[0]
+    recorded = encode(model, fitting.photometry.gamma)
     model_patch = None
     if fitting.keep_model:
-        model = problem.model
-        model_patch = np.full(model.shape[0] * model.shape[1], np.nan)
-        model_patch[model.sample_idx] = background + gain * model.light(theta, jac=False)[0]
-        model_patch = model_patch.reshape(model.shape)
+        shape = problem.model.shape
+        model_patch = np.full(shape[0] * shape[1], np.nan)
+        model_patch[problem.model.sample_idx] = recorded
+        model_patch = model_patch.reshape(shape)
     return GrainFit(
         f_n=np.array(f_n, dtype=float), f_t=np.array(f_t, dtype=float),
         f_n_err=np.array(f_n_err), f_t_err=np.array(f_t_err),
-        residual=float(np.sqrt(r_pix @ r_pix / n)), converged=bool(run.converged), cond=cond,
-        flag=",".join(flags), gain=float(gain), background=float(background), n_pixels=n,
-        cost=float(run.cost), theta=theta.copy(), information=info, gradient=grad,
-        balance_rows=bal, model=model_patch, window=fitting.window,
+        residual=float(np.sqrt(np.mean((recorded - fitting.raw) ** 2))), misfit=misfit,
+        converged=bool(run.converged), cond=cond, flag=",".join(flags), gain=float(gain),
+        background=float(background), gain_x=float(g_x), gain_y=float(g_y),
+        residual_fringes=_residual_fringes(run.p[m:problem.n_basis], fitting.scene),
+        n_pixels=n, cost=float(run.cost), theta=theta.copy(), params=run.p.copy(),
+        information=info,
+        gradient=grad, balance_rows=bal, model=model_patch, window=fitting.window,
     )
+
+
+def _residual_fringes(coef: np.ndarray, scene: Scene) -> float:
+    """RMS fringe order over the unit disk of residual coefficients (N/m), 0 without them."""
+    if coef.size == 0:
+        return 0.0
+    rr, phi = np.meshgrid(np.sqrt((np.arange(8) + 0.5) / 8), np.linspace(0, 2 * np.pi, 24,
+                                                                        endpoint=False))
+    poly = residual_basis((rr * np.cos(phi)).ravel(), (rr * np.sin(phi)).ravel())
+    a, b = poly @ coef[:6], poly @ coef[6:]
+    return float(np.sqrt(np.mean(a * a + 4 * b * b)) / scene.fringe_value)

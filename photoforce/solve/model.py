@@ -20,12 +20,15 @@ from photoforce import photoelastic as pe
 from photoforce.camera import gaussian_blur
 from photoforce.config import Scene
 from photoforce.solve.options import SolveOptions
+from photoforce.solve.photometry import Photometry, residual_basis
 
 BLUR_KERNEL_SIGMAS = 3.5  # half width of camera.gaussian_blur's kernel in σ: must match it
 WINDOW_MARGIN_PX = 2  # a grain's window reaches this far past the disk and the blur's reach
 DEFAULT_BIT_DEPTH = 8  # a float image does not say its depth: the sample data's 8 bits
 SATURATION_COUNTS = 0.5  # within half a count of full scale a pixel reads full scale
 BLUR_CHUNK = 128  # columns blurred at once by GrainModel.light_many: bounds the patch stack
+MIN_GAIN = 1e-3  # fitted gains stay above this (fractions of full scale): a gain is positive
+MAX_TILT = 0.5  # the gain varies by at most ±50 % across one disk: positive everywhere on it
 
 
 def blur_half_width(blur_px: float) -> int:
@@ -48,6 +51,13 @@ def saturation_threshold(bit_depth: int | None = None) -> float:
     """
     bits = DEFAULT_BIT_DEPTH if bit_depth is None else int(bit_depth)
     return 1.0 - SATURATION_COUNTS / (2**bits - 1)
+
+
+def quantisation_noise(bit_depth: int | None = None) -> float:
+    """Standard deviation (fractions of full scale) of rounding to counts of this bit depth,
+    one count over √12 (None: :data:`DEFAULT_BIT_DEPTH`)."""
+    bits = DEFAULT_BIT_DEPTH if bit_depth is None else int(bit_depth)
+    return 1.0 / ((2**bits - 1) * np.sqrt(12.0))
 
 
 def saturated_pixels(image: np.ndarray, saturated: np.ndarray | None = None,
@@ -163,27 +173,36 @@ class GrainModel:
     sample : numpy.ndarray
         Bool (H, W) of the fitted pixels.
     scene : Scene
-        Blur, fringe value, polariscope and pixel size.
+        Fringe value, polariscope and pixel size (and the blur, unless ``photometry``
+        gives one).
     oversample : int
         Sub-pixel samples per axis.
     frictionless : bool
         θ holds f_n only.
+    photometry : Photometry, optional
+        Bandwidth, leak, blur, contact width and the residual-birefringence columns
+        (:mod:`photoforce.solve.photometry`); default: DESIGN.md §3's model.
 
     Notes
     -----
     :meth:`light` returns ``outside + blur(light − outside)`` at the fitted pixels
-    (I0 = 1) and, if asked, its Jacobian (1/N).
+    (I0 = 1) and, if asked, its Jacobian (1/N; N/m⁻¹ for residual coefficients).
+    The basis vector q is θ, then (with ``photometry.residual``) the
+    :data:`~photoforce.solve.photometry.RESIDUAL_COLUMNS` coefficients (N/m):
+    a = Aq, b = Bq.
     """
 
     def __init__(self, shape, cx, cy, r_px, beta, sample, *, scene: Scene, oversample: int,
-                 frictionless: bool):
+                 frictionless: bool, photometry: Photometry | None = None):
+        ph = photometry or Photometry()
         self.shape = shape
         self.oversample = oversample
-        self.blur_px = scene.blur_px
+        self.blur_px = ph.blur(scene)
         self.fringe_value = scene.fringe_value
         self.polariscope = scene.polariscope
-        self.outside = 0.0 if scene.polariscope == "dark" else 1.0
-        width = blur_half_width(scene.blur_px)
+        self.bandwidth, self.leak = ph.bandwidth, ph.leak
+        self.outside = pe.outside_light(scene.polariscope)
+        width = blur_half_width(self.blur_px)
         h, w = shape
         rows, cols = np.mgrid[0:h, 0:w]
         # pixels whose centre is within half a pixel of the rim: some sub-sample may be inside
@@ -203,6 +222,8 @@ class GrainModel:
         self._crop = (min(lr.max() + width + 1, h) - r0, min(lc.max() + width + 1, w) - c0)
         self._light = (lr - r0) * self._crop[1] + (lc - c0)
         self._sample = (sr - r0) * self._crop[1] + (sc - c0)
+        #: (u, v) of the fitted pixels relative to the centre, in radii (illumination gradient)
+        self.uv = np.column_stack((sc - cx, sr - cy)) / r_px
         sx = np.broadcast_to((lc - cx)[:, None, None] + off[None, None, :],
                              (lr.size, oversample, oversample))
         sy = np.broadcast_to((lr - cy)[:, None, None] + off[None, :, None],
@@ -210,9 +231,15 @@ class GrainModel:
         inside = sx**2 + sy**2 < r_px**2
         owner = np.repeat(np.arange(lr.size), oversample**2)[inside.ravel()]
         mpp = scene.meters_per_pixel
-        a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp)
+        a, b = pe.difference_basis(sx[inside] * mpp, sy[inside] * mpp, beta, r_px * mpp,
+                                   half_angle=0.5 * ph.contact_px / r_px)
         if frictionless:
             a, b = a[:, 0::2], b[:, 0::2]
+        self.n_forces = a.shape[1]
+        if ph.residual:
+            poly = residual_basis(sx[inside] / r_px, sy[inside] / r_px)
+            zero = np.zeros_like(poly)
+            a, b = np.hstack((a, poly, zero)), np.hstack((b, zero, poly))
         self.a, self.b = np.ascontiguousarray(a), np.ascontiguousarray(b)
         n_in = owner.size
         self.average = sp.csr_matrix(
@@ -226,6 +253,11 @@ class GrainModel:
         self._avg_ab = sp.hstack((self.average, self.average), format="csc")
         self._avg_ab.sort_indices()
 
+    @property
+    def n_basis(self) -> int:
+        """Length of the basis vector q: forces, then residual coefficients."""
+        return self.a.shape[1]
+
     def blur(self, values: np.ndarray) -> np.ndarray:
         """The camera's blur of values at the light pixels (n_light, C), at the fitted pixels."""
         if not self.blur_px:
@@ -236,40 +268,58 @@ class GrainModel:
         out = gaussian_blur(patch.reshape(h, w, -1), self.blur_px).reshape(h * w, -1)
         return out[self._sample]
 
-    def order(self, theta: np.ndarray) -> np.ndarray:
-        """Fringe order at the model's sub-pixel samples for forces θ (N)."""
-        return np.hypot(self.a @ theta, 2.0 * (self.b @ theta)) / self.fringe_value
+    def blur_slope(self, q: np.ndarray) -> np.ndarray:
+        """∂(light at the fitted pixels)/∂(σ²) (1/px²) of a blurred model: by the heat
+        equation, ½ ∇² of the blurred light (five-point Laplacian)."""
+        pixels = self.average @ self._partials(self.a @ q, self.b @ q, False)[0]
+        h, w = self._crop
+        patch = np.zeros(h * w)
+        patch[self._light] = pixels - self.outside * self.fraction
+        image = gaussian_blur(patch.reshape(h, w), self.blur_px)
+        laplace = cv2.Laplacian(image, cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REFLECT)
+        return 0.5 * laplace.ravel()[self._sample]
 
-    def light(self, theta: np.ndarray, jac: bool = True):
-        """Light (n,) at the fitted pixels for forces θ (N), and its Jacobian (n, m) (1/N) or None.
+    def _partials(self, a, b, derivatives=True):
+        return pe.intensity_partials(a, b, self.fringe_value, self.polariscope, self.bandwidth,
+                                     self.leak, derivatives)
+
+    def light(self, q: np.ndarray, jac: bool = True):
+        """Light (n,) at the fitted pixels for the basis vector q, and its Jacobian (n, len q)
+        or None.
 
         ``jac`` False: the light alone (cheaper), None for the Jacobian.
         """
+        a, b = self.a @ q, self.b @ q
+        value, d_a, d_b = self._partials(a, b, jac)
         if jac:
-            # pe.intensity_jacobian: ∂I/∂θ = w (a A + 4 b B), w = ±π sin(2πN) / (Δ f_σ).
-            a, b = self.a @ theta, self.b @ theta
-            delta = np.hypot(a, 2.0 * b)
-            phase = np.pi * delta / self.fringe_value
-            light = np.sin(phase) ** 2
-            value = light if self.polariscope == "dark" else 1.0 - light
-            sign = np.pi if self.polariscope == "dark" else -np.pi
-            # sin 2πN vanishes with Δ: the guard only avoids 0/0
-            w = (sign / (self.fringe_value * self.oversample**2)) * np.sin(2.0 * phase) / (
-                np.maximum(delta, 1e-300))
-            np.multiply(w, a, out=self._avg_ab.data[: w.size])
-            np.multiply(w, 4.0 * b, out=self._avg_ab.data[w.size:])
+            scale = 1.0 / self.oversample**2
+            np.multiply(d_a, scale, out=self._avg_ab.data[: d_a.size])
+            np.multiply(d_b, scale, out=self._avg_ab.data[d_a.size:])
             pixels = np.column_stack((self.average @ value, self._avg_ab @ self._ab))
         else:
-            stacked = pe.intensity_from_order(self.order(theta), self.polariscope)[:, None]
-            pixels = self.average @ stacked
+            pixels = (self.average @ value)[:, None]
         pixels[:, 0] -= self.outside * self.fraction
         out = self.blur(pixels)
         return self.outside + out[:, 0], (out[:, 1:] if jac else None)
 
-    def light_many(self, thetas: np.ndarray) -> np.ndarray:
-        """Light at the fitted pixels (n, L) for L force vectors, the columns of (m, L) (N)."""
-        order = np.hypot(self.a @ thetas, 2.0 * (self.b @ thetas)) / self.fringe_value
-        pixels = self.average @ pe.intensity_from_order(order, self.polariscope)
+    def fringe_frequency(self, q: np.ndarray) -> np.ndarray:
+        """Fringe frequency (fringes/px) at each fitted pixel for the basis vector q: the
+        spread of the fringe order over the pixel's sub-pixel samples per their spread in
+        position (0 with one sample)."""
+        if self.oversample == 1:
+            return np.zeros(self.sample_idx.size)
+        # one more entry: reduceat reads a[start] for a pixel without samples (masked out)
+        order = np.append(np.hypot(self.a @ q, 2.0 * (self.b @ q)) / self.fringe_value, 0.0)
+        starts = self.average.indptr[:-1]
+        filled = np.diff(self.average.indptr) > 0
+        spread = np.where(filled, np.maximum.reduceat(order, starts)
+                          - np.minimum.reduceat(order, starts), 0.0)
+        at = np.searchsorted(self._light, self._sample)
+        return spread[at] / (np.sqrt(2.0) * (1.0 - 1.0 / self.oversample))
+
+    def light_many(self, qs: np.ndarray) -> np.ndarray:
+        """Light at the fitted pixels (n, L) for L basis vectors, the columns of (len q, L)."""
+        pixels = self.average @ self._partials(self.a @ qs, self.b @ qs, False)[0]
         pixels -= self.outside * self.fraction[:, None]
         out = np.concatenate([self.blur(pixels[:, i:i + BLUR_CHUNK])
                               for i in range(0, pixels.shape[1], BLUR_CHUNK)], axis=1)
@@ -277,28 +327,74 @@ class GrainModel:
 
 
 class GrainProblem:
-    """Residual vector and Jacobian of one grain's fit: pixel rows, then balance rows.
+    """Residual vector and Jacobian of one grain's fit: pixel rows, balance rows, prior rows.
+
+    The parameters p are the model's basis vector q (θ, then any residual-birefringence
+    coefficients) followed by the fitted levels: none (``fixed_scale`` given), (gain,
+    background), or with ``tilt`` (gain, background, g_x, g_y) — pixel = background +
+    (gain + g_x u + g_y v) · light, (u, v) in radii from the centre. Levels are linear
+    given q; :meth:`bound` keeps the gain positive on the whole disk.
 
     Parameters
     ----------
     model : GrainModel
         The grain's camera model.
     data : numpy.ndarray
-        Image values at the model's fitted pixels (fractions of full scale).
+        Linear image values at the model's fitted pixels (fractions of full scale).
     balance : numpy.ndarray
         Weighted balance rows (rows, m) acting on θ.
     fixed_scale : tuple of float, optional
-        Calibrated (gain, background); None: both are fitted, the last two entries of p.
+        Calibrated (gain, background); None: fitted.
+    tilt : bool
+        Fit the gain's gradient too (needs ``fixed_scale`` None).
+    level_prior : tuple of numpy.ndarray, optional
+        (mean, weight), each (4,): rows weight·(level − mean) for (gain, background, g_x,
+        g_y) (weights in residual units per level unit; 0: no row).
+    residual_weight : float
+        Rows residual_weight·c on the residual coefficients (0: none).
+    min_gain : float
+        Lowest fitted gain (fractions of full scale; at least :data:`MIN_GAIN`).
     """
 
-    def __init__(self, model: GrainModel, data, balance, fixed_scale):
+    def __init__(self, model: GrainModel, data, balance, fixed_scale=None, *, tilt=False,
+                 level_prior=None, residual_weight=0.0, min_gain=MIN_GAIN):
         self.model, self.data, self.balance = model, data, balance
         self.fixed = fixed_scale
         self.m = balance.shape[1]
+        self.n_basis = model.n_basis
+        self.n_levels = 0 if fixed_scale is not None else (4 if tilt else 2)
+        self.level_prior = level_prior if self.n_levels == 4 else None
+        self.residual_weight = residual_weight if self.n_basis > self.m else 0.0
+        self.min_gain = max(min_gain, MIN_GAIN)
+
+    @property
+    def n_params(self) -> int:
+        return self.n_basis + self.n_levels
+
+    def levels(self, p) -> np.ndarray:
+        """(gain, background, g_x, g_y) at ``p`` (fractions of full scale)."""
+        if self.fixed is not None:
+            return np.array([self.fixed[0], self.fixed[1], 0.0, 0.0])
+        lv = p[self.n_basis:]
+        return np.array([lv[0], lv[1], *(lv[2:4] if lv.size == 4 else (0.0, 0.0))])
 
     def scale(self, p):
         """(gain, background) at parameters ``p`` (fractions of full scale)."""
-        return self.fixed if self.fixed is not None else (p[self.m], p[self.m + 1])
+        gain, background, *_ = self.levels(p)
+        return gain, background
+
+    def bound(self, p: np.ndarray) -> np.ndarray:
+        """``p`` with the gain ≥ ``min_gain`` and its gradient within :data:`MAX_TILT`·gain
+        (a new array)."""
+        p = p.copy()
+        if self.n_levels:
+            k = self.n_basis
+            p[k] = max(p[k], self.min_gain)
+            if self.n_levels == 4:
+                tilt = np.hypot(p[k + 2], p[k + 3])
+                if tilt > MAX_TILT * p[k]:
+                    p[k + 2:k + 4] *= MAX_TILT * p[k] / tilt
+        return p
 
     def misfit(self, run) -> float:
         """RMS pixel residual of an LM run's result (:class:`LMResult`), in units of the gain."""
@@ -306,20 +402,39 @@ class GrainProblem:
         n = self.data.size
         return float(np.sqrt(r[:n] @ r[:n] / n) / self.scale(run.p)[0])
 
+    def pixels(self, p, jac=True):
+        """Model pixels (levels applied) at ``p``, the light and its Jacobian (or None)."""
+        gain, background, g_x, g_y = self.levels(p)
+        light, j_light = self.model.light(p[: self.n_basis], jac)
+        gain_map = gain + g_x * self.model.uv[:, 0] + g_y * self.model.uv[:, 1]
+        return background + gain_map * light, light, gain_map, j_light
+
     def __call__(self, p, jac=True):
-        """Residual (model − image, then balance) at ``p`` and its Jacobian (or None)."""
-        theta = p[: self.m]
-        gain, background = self.scale(p)
-        light, j_light = self.model.light(theta, jac)
-        r = np.concatenate((background + gain * light - self.data, self.balance @ theta))
+        """Residual (model − image, balance, priors) at ``p`` and its Jacobian (or None)."""
+        model, light, gain_map, j_light = self.pixels(p, jac)
+        parts = [model - self.data, self.balance @ p[: self.m]]
+        if self.residual_weight:
+            parts.append(self.residual_weight * p[self.m:self.n_basis])
+        if self.level_prior is not None:
+            mean, weight = self.level_prior
+            parts.append(weight * (self.levels(p) - mean))
+        r = np.concatenate(parts)
         if not jac:
             return r, None
-        n = self.data.size
-        cols = self.m + (0 if self.fixed is not None else 2)
-        j = np.zeros((r.size, cols))
-        j[:n, : self.m] = gain * j_light
-        j[n:, : self.m] = self.balance
-        if self.fixed is None:
-            j[:n, self.m] = light
-            j[:n, self.m + 1] = 1.0
+        n, k = self.data.size, self.n_basis
+        j = np.zeros((r.size, self.n_params))
+        j[:n, :k] = gain_map[:, None] * j_light
+        row = n + self.balance.shape[0]
+        j[n:row, : self.m] = self.balance
+        if self.n_levels:
+            j[:n, k] = light
+            j[:n, k + 1] = 1.0
+        if self.n_levels == 4:
+            j[:n, k + 2] = self.model.uv[:, 0] * light
+            j[:n, k + 3] = self.model.uv[:, 1] * light
+        if self.residual_weight:
+            j[row:row + k - self.m, self.m:k] = self.residual_weight * np.eye(k - self.m)
+            row += k - self.m
+        if self.level_prior is not None:
+            j[row:, k:] = np.diag(self.level_prior[1])
         return r, j

@@ -4,7 +4,9 @@ Reciprocity is enforced by a sparse covariance-weighted least-squares step: the
 unknowns are one (f_n, f_t) per contact (both directed rows carry the same values in
 :mod:`photoforce.tables`' convention), each solved grain contributing the quadratic
 model of its pixel misfit (its Gauss–Newton information and gradient) and its balance
-rows. Wall contacts are seen from one side only.
+rows. Wall contacts are seen from one side only. The standard errors are the exact
+diagonal of the normal matrix's inverse, by a block-tridiagonal recursion over
+breadth-first levels of the network (:func:`inverse_diagonal`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
+from threadpoolctl import threadpool_limits
 
 from photoforce.solve.optimise import project_cone
 
@@ -22,7 +26,9 @@ if TYPE_CHECKING:
     from photoforce.solve.grain import GrainFit
 
 RIDGE = 1e-12  # × the largest diagonal, added to it: round-off never makes the system singular
-ERROR_COLUMNS = 512  # columns of the inverse solved at once for the standard errors (memory)
+MIN_BLOCK = 48  # unknowns: BFS levels merged into blocks at least this large (fewer, larger steps)
+PERIPHERAL_SWEEPS = 1  # BFS sweeps to the farthest node before the levels are taken
+BLAS_THREADS = 1  # for the dense blocks: OpenBLAS threads on a busy 2-core machine: 10-40x slower
 
 
 def balance_matrix(beta, frictionless: bool = False) -> np.ndarray:
@@ -73,7 +79,8 @@ def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFra
     mu : float
         Friction coefficient: the result is projected onto the cone.
     errors : bool
-        Compute the standard errors (the diagonal of the inverse is most of the cost).
+        Compute the standard errors: the square roots of the diagonal of the normal
+        matrix's inverse (:func:`inverse_diagonal`, exact).
 
     Returns
     -------
@@ -116,7 +123,7 @@ def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFra
     x[keep] = lu.solve(rhs[keep])
     var = np.full(n_unk, np.nan)
     if errors:
-        var[keep] = _inverse_diagonal(lu, keep.size)
+        var[keep] = inverse_diagonal(mat)
     err = np.sqrt(np.clip(var, 0, None))
     x = x.reshape(-1, d)
     err = err.reshape(-1, d)
@@ -131,12 +138,105 @@ def reconcile(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFra
             sides[unit_of_row])
 
 
-def _inverse_diagonal(lu, size: int) -> np.ndarray:
-    """Diagonal of the inverse of the LU-factored matrix, :data:`ERROR_COLUMNS` at a time."""
-    out = np.empty(size)
-    for start in range(0, size, ERROR_COLUMNS):
-        cols = np.arange(start, min(start + ERROR_COLUMNS, size))
-        e = np.zeros((size, cols.size))
-        e[cols, np.arange(cols.size)] = 1.0
-        out[cols] = lu.solve(e)[cols, np.arange(cols.size)]
+def inverse_diagonal(mat) -> np.ndarray:
+    """Diagonal of the inverse of a sparse symmetric positive-definite matrix, exactly.
+
+    Exact to round-off (no sampling, no truncation; against a dense inverse ~1e-15
+    relative on our frames): the unknowns are ordered by breadth-first levels of the
+    matrix graph, each connected component from a pseudo-peripheral unknown, the
+    components one after another. A nonzero joins a level to itself or to a
+    neighbouring level, so consecutive levels, merged into blocks of at least
+    :data:`MIN_BLOCK` unknowns, make the matrix block tridiagonal, with diagonal
+    blocks D_l and couplings C_l = A[l, l+1]. Forward, the Schur complements
+    S_l = D_l − C_{l−1}ᵀ S_{l−1}⁻¹ C_{l−1}; backward, the diagonal blocks of the
+    inverse, G_l = S_l⁻¹ + X_l G_{l+1} X_lᵀ with X_l = S_l⁻¹ C_l.
+
+    Cost: O(Σ_l b_l³) for blocks of b_l unknowns, in dense single-threaded BLAS
+    steps. A 2D contact network's levels are about as wide as the packing (b ~ √N),
+    so the flops grow as N², but with a small constant: 0.13 s for a 1228-disk
+    frame (4740 unknowns, blocks ≤ 204), ~0.15 ms per grain at 5000 grains, against
+    the ~23 ms per grain of the fits. The dense columns of the inverse that it
+    replaces took ~50–140 s for the same frame.
+
+    Parameters
+    ----------
+    mat : scipy.sparse matrix
+        (n, n), symmetric positive definite (units u).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n,) the diagonal of ``mat``⁻¹ (units 1/u).
+    """
+    mat = sp.csr_matrix(mat)
+    level = _levels(sp.csr_matrix((np.ones(mat.nnz), mat.indices, mat.indptr), mat.shape))
+    perm = np.argsort(level, kind="stable")
+    bounds = _merged_blocks(np.bincount(level))
+    ordered = mat[perm][:, perm].tocsr()
+    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+        return _block_tridiagonal_diagonal(ordered, bounds)[np.argsort(perm)]
+
+
+def _block_tridiagonal_diagonal(mat, bounds: list[int]) -> np.ndarray:
+    """Diagonal of the inverse of a block-tridiagonal SPD matrix (blocks at ``bounds``)."""
+    inverses, steps = [], []  # S_l⁻¹ and X_l = S_l⁻¹ C_l
+    coupling = None
+    for lo, hi, nxt in zip(bounds[:-1], bounds[1:], [*bounds[2:], None], strict=True):
+        schur = mat[lo:hi, lo:hi].toarray()
+        if coupling is not None:
+            schur -= coupling.T @ steps[-1]
+        inverses.append(np.linalg.inv(schur))
+        if nxt is not None:
+            coupling = mat[lo:hi, hi:nxt].toarray()
+            steps.append(inverses[-1] @ coupling)
+    out = np.empty(mat.shape[0])
+    block = inverses[-1]
+    out[bounds[-2]:] = np.diag(block)
+    for k in range(len(steps) - 1, -1, -1):
+        block = inverses[k] + steps[k] @ block @ steps[k].T
+        out[bounds[k]:bounds[k + 1]] = np.diag(block)
     return out
+
+
+def _levels(graph) -> np.ndarray:
+    """Breadth-first level of every node of a graph (unit weights), its components one
+    after another.
+
+    Each component's levels start at a pseudo-peripheral node (the farthest from its
+    first node), which makes the levels few and narrow; the next component's levels
+    follow the last level of the one before.
+    """
+    count, label = csgraph.connected_components(graph, directed=False)
+    root = np.unique(label, return_index=True)[1]
+    for _ in range(PERIPHERAL_SWEEPS):
+        dist = _distances(graph, root)
+        far = np.lexsort((-dist, label))  # per component, the farthest node first
+        root = far[np.searchsorted(label[far], np.arange(count))]
+    dist = _distances(graph, root)
+    depth = np.zeros(count, int)
+    np.maximum.at(depth, label, dist + 1)
+    return (np.cumsum(depth) - depth)[label] + dist
+
+
+def _distances(graph, roots: np.ndarray) -> np.ndarray:
+    """Breadth-first distance of every node from the root of its component (ints)."""
+    n = graph.shape[0]
+    hub = sp.coo_matrix((np.ones(roots.size), (np.full(roots.size, n), roots)),
+                        shape=(n + 1, n + 1))
+    linked = sp.block_diag((graph, sp.csr_matrix((1, 1)))) + hub
+    dist = csgraph.shortest_path(linked, directed=False, unweighted=True, indices=n)
+    return dist[:n].astype(int) - 1
+
+
+def _merged_blocks(counts: np.ndarray) -> list[int]:
+    """Block boundaries (positions in level order): consecutive levels of ``counts``
+    nodes merged until a block holds at least :data:`MIN_BLOCK` (the last may hold fewer)."""
+    bounds, size = [0], 0
+    for c in counts:
+        size += int(c)
+        if size >= MIN_BLOCK:
+            bounds.append(bounds[-1] + size)
+            size = 0
+    if size:
+        bounds.append(bounds[-1] + size)
+    return bounds

@@ -3,7 +3,8 @@
 A *problem* is any callable ``problem(p, jac=True) -> (r, J or None)`` (residual
 vector and its Jacobian) with an attribute ``m``, the number of leading entries of
 ``p`` that are forces θ (N); the entries after them (a grain's gain and background)
-are not bounded.
+are bounded only by the optional ``bound`` of :func:`levenberg_marquardt` (e.g. a
+grain's gain kept positive).
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def project_cone(theta: np.ndarray, mu: float, frictionless: bool) -> np.ndarray
 
 
 def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, max_iter: int,
-                        ftol: float) -> LMResult:
+                        ftol: float, bound=None) -> LMResult:
     """Minimise Σ r² from ``p`` by LM, every trial projected onto the friction cone.
 
     Parameters
@@ -96,6 +97,9 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
     ftol : float
         The run ends when the actual or the linear model's decrease of the cost is
         at most ``ftol`` × the cost.
+    bound : callable, optional
+        ``bound(p) -> p``: the feasible point of the entries after the forces, applied
+        to every trial after the cone.
 
     Returns
     -------
@@ -106,7 +110,7 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
     def project(q):
         q = q.copy()
         q[:m] = project_cone(q[:m], mu, frictionless)
-        return q
+        return q if bound is None else bound(q)
 
     p = project(p)
     r, j = problem(p)

@@ -55,13 +55,18 @@ class SolveOptions:
     rescue_keep : int
         Starts the rescue hands on after each stage.
     misfit : float
-        RMS misfit (fractions of the gain) above which a fit is ``poor_fit`` (and the
-        rescue is tried first).
+        RMS misfit (fractions of the gain) above which a fit of a lone grain
+        (:func:`photoforce.solve.solve_grain`) is ``poor_fit`` (and the rescue is tried
+        first), and above which a frame's calibration grain is fitted again with the rescue.
     misfit_noise : float
-        :func:`photoforce.solve.solve_frame` lowers ``misfit`` to this many times the
-        frame's median misfit ...
+        :func:`photoforce.solve.solve_frame` sets the poor-fit limit to this many times
+        the frame's median misfit (a fit that far above the frame's own noise and model
+        error is a wrong fringe branch) ...
     misfit_floor : float
-        ... but not below this (fractions of the gain).
+        ... but not below this (fractions of the gain) ...
+    misfit_max : float
+        ... nor above this: a quarter of the fringe contrast, beyond which the model does
+        not describe a grain whatever the frame.
     rim_px : float
         Rim band excluded from the fit (px).
     contact_px, contact_frac : float
@@ -82,6 +87,13 @@ class SolveOptions:
         from their neighbours' reconciled forces.
     radius_range : float
         Half range (px) of the frame's radius-offset fit (0: radii used as given).
+    response, blur, bandwidth, contact_width, leak, illumination, residual : str
+        Switches of the model terms (:mod:`photoforce.solve.photometry`): "auto" (on
+        where the frame's calibration grains ask for it, :mod:`photoforce.solve.terms`),
+        "on" (fitted whatever the evidence) or "off" (DESIGN.md §3's model).
+    gamma : float or None
+        The camera's response exponent as known (signal = linear^(1/γ)); given, it is
+        used as it is and not fitted.
     """
 
     oversample: int = 2
@@ -104,6 +116,7 @@ class SolveOptions:
     misfit: float = 0.06
     misfit_noise: float = 3.0
     misfit_floor: float = 0.02
+    misfit_max: float = 0.25
     rim_px: float = 1.5
     contact_px: float = 3.0
     contact_frac: float = 0.1
@@ -113,15 +126,23 @@ class SolveOptions:
     max_cond: float = 1e6
     network_rounds: int = 2
     radius_range: float = 1.0
+    response: str = "auto"
+    blur: str = "auto"
+    bandwidth: str = "auto"
+    contact_width: str = "auto"
+    leak: str = "auto"
+    illumination: str = "auto"
+    residual: str = "auto"
+    gamma: float | None = None
 
 
 #: The named trade-offs of time against accuracy (a scene's ``[solve] preset``).
 PRESETS = {
-    "fast": SolveOptions(stride=2, max_pixels=1500, max_iter=15, rescue_rounds=1,
-                         rescue_keep=1),
+    "fast": SolveOptions(max_iter=8, ftol=1e-4, coarse_ftol=1e-2, start_levels=8, start_iter=5,
+                         start_ftol=1e-2, rescue_rounds=1, rescue_keep=1, network_rounds=0),
     "balanced": SolveOptions(),
-    "accurate": SolveOptions(max_pixels=30000, max_iter=80, restarts=3, scan=40, start_keep=2,
-                             ftol=1e-12, rescue_rounds=3, rescue_keep=3),
+    "accurate": SolveOptions(max_pixels=30000, rim_px=1.0, contact_px=2.5, contact_frac=0.08,
+                             balance_weight=0.05),
 }
 
 
@@ -131,8 +152,9 @@ def solve_options(preset: str | SolveOptions | Scene = "balanced", **changes) ->
     Parameters
     ----------
     preset : str, SolveOptions or Scene
-        A name of :data:`PRESETS`, options as they are, or a scene (its ``preset``,
-        and its ``radius_fit_px`` as ``radius_range``).
+        A name of :data:`PRESETS`, options as they are, or a scene (its ``preset``, its
+        ``radius_fit_px`` as ``radius_range`` and the fields its ``[solve]`` table sets,
+        ``Scene.solve_settings``).
     **changes
         Fields of :class:`SolveOptions` to replace.
 
@@ -146,7 +168,7 @@ def solve_options(preset: str | SolveOptions | Scene = "balanced", **changes) ->
         For a preset name that :data:`PRESETS` does not hold.
     """
     if isinstance(preset, Scene):
-        changes = {"radius_range": preset.radius_fit_px, **changes}
+        changes = {"radius_range": preset.radius_fit_px, **preset.solve_settings, **changes}
         preset = preset.preset
     if isinstance(preset, str):
         if preset not in PRESETS:

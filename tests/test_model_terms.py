@@ -1,0 +1,215 @@
+"""The solver's model terms against images the solver's model did not make.
+
+Each departure of ``photoforce.mismatch`` is rendered alone into one small walled
+packing; the frame's calibration must switch the matching term on (and fit its value
+where it has one) and the forces must come out within 2 % (median); an image without
+the departure must switch nothing on. Also: the plane polariscope, the Jacobian of every
+term, the scene keys and a frame whose fits cannot reach their limit failing fast.
+"""
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from photoforce import packing, solve, synth, truth
+from photoforce import photoelastic as pe
+from photoforce.camera import NOISELESS, Camera
+from photoforce.config import Scene, SizeClass
+from photoforce.mismatch import Effects, render_mismatch
+from photoforce.solve.model import sample_mask
+from photoforce.solve.photometry import Photometry
+from photoforce.tables import WALL
+
+MPP, FS, R = 1e-4, 200.0, 16.0
+SCENE = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=0.5, blur_px=0.7,
+              size_classes=(SizeClass("small", R), SizeClass("large", 1.4 * R)))
+
+
+@pytest.fixture(scope="module")
+def packed():
+    """16 walled frictional disks (r = 16 / 22.4 px), 1.5 fringes on average: the truth."""
+    pack = packing.jammed_packing(16, 1e-3, friction=0.5, walls=True, seed=3)
+    grains, contacts, info = packing.packing_to_scene(pack, radius_px_small=R,
+                                                      meters_per_pixel=MPP, fringe_value=FS,
+                                                      mean_fringes=1.5)
+    return grains, contacts, (info["height_px"], info["width_px"])
+
+
+def solve_rendered(frame, contacts, scene=SCENE):
+    """Solve a rendered frame on the true geometry: (grain table, median error, solved share)."""
+    geometry = contacts.drop(columns=["f_n", "f_t"]).assign(valid=True)
+    grains, found = solve.solve_frame(frame.fringe / 255.0, frame.grains, geometry, scene,
+                                      saturated=frame.fringe == 255,
+                                      options=solve.solve_options(scene, radius_range=0.0))
+    table = truth.compare_forces(grains, found, frame.grains, contacts)
+    loaded = table[table["load"] > 0.1]
+    return grains, float(loaded.loc[loaded["solved"], "error"].median()), loaded["solved"].mean()
+
+
+def test_no_term_where_the_image_has_no_departure(packed):
+    """The solver's own renderer and camera noise: every term stays off, DESIGN.md §3's
+    model is the answer (the outputs say so)."""
+    grains, contacts, shape = packed
+    frame = synth.render_frame(grains, contacts, SCENE, shape, camera=Camera(), seed=1)
+    out, error, share = solve_rendered(frame, contacts)
+    assert out.attrs["photometry"]["terms"] == [] and (out["model_terms"] == "").all()
+    assert out["gamma"].iloc[0] == 1.0 and out["blur_px"].iloc[0] == SCENE.blur_px
+    assert error < 0.005 and share == 1.0
+
+
+@pytest.mark.parametrize("effects, term, value, fitted", [
+    (Effects(gamma=2.2), "response", "gamma", (2.0, 2.6)),
+    (Effects(bandwidth=0.05), "bandwidth", "bandwidth", (0.04, 0.055)),
+    (Effects(leak=0.03), "leak", "leak", (0.02, 0.04)),
+    (Effects(psf="defocus"), "blur", "blur_px", (0.75, 0.9)),
+    (Effects(illumination=0.2), "illumination", None, None),
+    (Effects(residual=0.2), "residual", "residual_fringes", (0.05, 1.0)),
+])
+def test_a_departure_switches_its_term_on_and_the_forces_hold(packed, effects, term, value,
+                                                              fitted):
+    """Gamma 2.2, a 5 % bandwidth (the renderer's ±2σ truncated spectrum has an effective
+    width of 0.046), a 3 % leak, a defocus pillbox (σ 0.7 px as a Gaussian, wider in its
+    fringe contrast), a ±10 % illumination gradient or a residual birefringence of 0.2
+    fringe at the rim: the term is on, its value in range (the residual's per grain), the
+    median force error ≤ 2 % with ≥ 80 % of the loaded contacts solved."""
+    grains, contacts, shape = packed
+    frame = render_mismatch(grains, contacts, SCENE, shape, effects, Camera(), seed=1)
+    out, error, share = solve_rendered(frame, contacts)
+    assert term in out.attrs["photometry"]["terms"]
+    if value is not None:
+        assert fitted[0] <= out.loc[out["solved"], value].median() <= fitted[1]
+    assert error <= 0.02 and share >= 0.8
+
+
+def test_a_term_switched_off_is_off_and_on_is_fitted(packed):
+    """The switches from the scene: "off" leaves the γ-encoded image to the plain model,
+    "on" fits the response whatever the evidence."""
+    grains, contacts, shape = packed
+    frame = render_mismatch(grains, contacts, SCENE, shape, Effects(gamma=2.2), Camera(),
+                            seed=1)
+    off = SCENE.replace(solve_settings={t: "off" for t in (
+        "response", "blur", "bandwidth", "contact_width", "leak", "illumination", "residual")})
+    out, *_ = solve_rendered(frame, contacts, off)
+    assert out.attrs["photometry"]["terms"] == [] and out["gamma"].iloc[0] == 1.0
+    given = SCENE.replace(solve_settings={"gamma": 2.2})
+    out, error, _ = solve_rendered(frame, contacts, given)
+    assert out["gamma"].iloc[0] == 2.2 and "response" not in out.attrs["photometry"]["terms"]
+    assert error <= 0.02
+
+
+def _render_plane(beta, f_n, f_t, polariscope, size=78, r_px=30.0):
+    """A grain in a plane polariscope: the light at 2×2 sub-samples (the solver's sampling),
+    no blur; outside the disk the polariscope's own field."""
+    c = (size - 1) / 2 + 0.3
+    off = np.array([-0.25, 0.25])
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    light = np.zeros((size, size))
+    for dy in off:
+        for dx in off:
+            x, y = xx + dx - c, yy + dy - c
+            inside = np.hypot(x, y) < r_px
+            sub = np.full((size, size), pe.outside_light(polariscope))
+            sub[inside] = pe.intensity(x[inside] * MPP, y[inside] * MPP, beta, f_n, f_t,
+                                       r_px * MPP, FS, polariscope)
+            light += sub / 4
+    return light, c
+
+
+@pytest.mark.parametrize("polariscope", ["plane-dark", "plane-bright"])
+def test_plane_polariscope_forces_are_recovered(polariscope):
+    """sin²(2φ) sin²(πN) (and its complement): noise-free forces back to 1e-3."""
+    beta = np.array([0.3, 0.3 + 2.1, 0.3 + 4.2])
+    f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    theta = pe.pack_forces(np.array([1.2, 1.0, 0.9]) * f_1, 0.0)
+    bal = solve.balance_matrix(beta)
+    theta -= bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
+    f_n, f_t = theta[0::2], theta[1::2]
+    image, c = _render_plane(beta, f_n, f_t, polariscope)
+    scene = dataclasses.replace(SCENE, polariscope=polariscope, blur_px=0.0)
+    fit = solve.solve_grain(image, c, c, 30.0, beta, scene, gain=1.0, background=0.0)
+    err = np.hypot(fit.f_n - f_n, fit.f_t - f_t) / np.hypot(f_n, f_t)
+    assert fit.solved and np.max(err) < 1e-3
+
+
+@pytest.mark.parametrize("polariscope, photometry", [
+    ("plane-dark", Photometry(bandwidth=0.04, leak=0.05)),
+    ("dark", Photometry(contact_px=4.0, residual=True)),
+    ("bright", Photometry(bandwidth=0.03, leak=0.02, residual=True)),
+])
+def test_grain_model_jacobian_of_every_term(polariscope, photometry):
+    """GrainModel.light's Jacobian against finite steps, with each model term on (the
+    residual-birefringence coefficients included)."""
+    rng = np.random.default_rng(4)
+    scene = dataclasses.replace(SCENE, polariscope=polariscope)
+    beta = np.sort(rng.uniform(0, 2 * np.pi, 4))
+    shape, cx, cy = (78, 78), 38.3, 37.8
+    sample = sample_mask(shape, cx, cy, 30, beta, solve.solve_options(scene))
+    model = solve.GrainModel(shape, cx, cy, 30, beta, sample, scene=scene, oversample=2,
+                             frictionless=False, photometry=photometry)
+    f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    q = np.concatenate((pe.pack_forces(rng.uniform(1, 3, 4) * f_1, 0.1 * f_1),
+                        rng.normal(0, 0.2 * FS, model.n_basis - 8)))
+    value, jac = model.light(q)
+    np.testing.assert_allclose(model.light(q, jac=False)[0], value, atol=1e-12)
+    for col in range(q.size):
+        h = 1e-6 * (f_1 if col < 8 else FS)
+        step = np.zeros_like(q)
+        step[col] = h
+        fd = (model.light(q + step, False)[0] - model.light(q - step, False)[0]) / (2 * h)
+        np.testing.assert_allclose(jac[:, col], fd, atol=1e-5 * np.abs(jac[:, col]).max())
+
+
+def test_a_frame_whose_fits_cannot_reach_their_limit_fails_fast(packed, monkeypatch):
+    """An unreachable poor-fit limit: every fit fails, and the frame costs at most twice
+    the model evaluations of the same frame solved (the rescue stops once a calibration
+    grain's rescue found nothing better)."""
+    grains, contacts, shape = packed
+    frame = synth.render_frame(grains, contacts, SCENE, shape, camera=Camera(), seed=1)
+    calls = [0]
+    light = solve.GrainModel.light
+
+    def counted(self, q, jac=True):
+        calls[0] += 1
+        return light(self, q, jac)
+
+    monkeypatch.setattr(solve.GrainModel, "light", counted)
+    work = []
+    for settings in ({}, {"misfit": 1e-4, "misfit_floor": 0.0, "misfit_max": 1e-4}):
+        calls[0] = 0
+        out, _, share = solve_rendered(frame, contacts, SCENE.replace(solve_settings=settings))
+        work.append(calls[0])
+    assert share == 0.0 and out["flag"].str.contains("poor_fit").any()
+    assert work[1] <= 2 * work[0]
+
+
+def test_a_grains_gain_stays_positive():
+    """A patch whose fringes the model cannot follow (noise only): the fitted gain is
+    positive, at least half the patch's level range, never negative."""
+    rng = np.random.default_rng(2)
+    image = 0.3 + 0.05 * rng.standard_normal((80, 80))
+    beta = np.array([0.0, np.pi])
+    fit = solve.solve_grain(image, 39.5, 39.5, 30.0, beta, SCENE)
+    levels = np.percentile(image[20:60, 20:60], (1, 99))
+    assert fit.gain > 0.45 * (levels[1] - levels[0])
+
+
+def test_kept_model_patches_are_in_the_grain_table():
+    """keep_model: the grain table carries each fitted grain's model patch (its window in
+    the image, its fitted pixels as the image records them)."""
+    beta = np.array([0.4, 0.4 + np.pi])
+    f = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    g = pd.DataFrame({"id": [0], "x": [40e-4], "y": [40e-4], "r": [30e-4]})
+    c = pd.DataFrame({"contact_id": [0, 1], "i": 0, "j": WALL, "wall": ["left", "right"],
+                      "beta": beta, "f_n": f, "f_t": 0.0})
+    scene = dataclasses.replace(SCENE, blur_px=0.0)
+    frame = synth.render_frame(g, c, scene, (81, 81), camera=NOISELESS)
+    out, _ = solve.solve_frame(frame.fringe / NOISELESS.full_scale, frame.grains,
+                               c.drop(columns=["f_n", "f_t"]), scene, gain=1.0, background=0.0,
+                               keep_model=True)
+    (r0, r1, c0, c1), patch = out.attrs["model_patches"][0]
+    observed = frame.fringe[r0:r1, c0:c1] / NOISELESS.full_scale
+    fitted = np.isfinite(patch)
+    assert fitted.sum() > 1000
+    np.testing.assert_allclose(patch[fitted], observed[fitted], atol=1e-3)
