@@ -138,8 +138,8 @@ class SolveOptions:
 
 #: The named trade-offs of time against accuracy (a scene's ``[solve] preset``).
 PRESETS = {
-    "fast": SolveOptions(max_iter=8, ftol=1e-4, coarse_ftol=1e-2, start_levels=8, start_iter=5,
-                         start_ftol=1e-2, rescue_rounds=1, rescue_keep=1, network_rounds=0),
+    "fast": SolveOptions(max_iter=8, ftol=1e-4, coarse_ftol=1e-2, start_levels=12, start_iter=10,
+                         rescue_rounds=1, rescue_keep=1, network_rounds=0),
     "balanced": SolveOptions(),
     "accurate": SolveOptions(max_pixels=30000, rim_px=1.0, contact_px=2.5, contact_frac=0.08,
                              balance_weight=0.05),
