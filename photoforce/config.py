@@ -80,10 +80,20 @@ Example (every key; those with a default may be left out)::
     min_votes = 0.25            # a centre candidate holds this fraction of a full rim's votes
     min_coverage = 0.3          # share of a disk's in-image rays that must see its rim
     max_residual = 0.04         # RMS rim residual, fraction of the smallest radius
+    rim_low = 0.25              # single layout: rims sought where a ray falls this far from
+                                #   the gap to the disk level, then at the half level
+    consensus_px = 1.0          # single layout: rim points within this (px; 1 % of r if more)
+                                #   of the consensus circle agree with it
     contact_sigma = 3.0         # a lit pixel departs from its grain's unloaded level by
     contact_level = 0.05        #   >= contact_sigma x (the noise; the flattest grains'
                                 #   texture up to contact_level x the fringe amplitude)
     contact_share = 0.5         # a contact side is loaded when this share of its square is lit
+    unloaded_quantile = 0.05    # a grain's unloaded level: this quantile of its local means
+                                #   (from the dark end in dark field, the bright end otherwise)
+    flat_quantile = 0.1         # the flattest grains (this quantile of their spreads) set the
+                                #   texture
+    washed = 0.25               # a grain this share of the fringe amplitude off the field's
+                                #   unloaded level is washed out (judged against the field's)
     gap_sigma = 4.0             # a pair's rim gap is at most touching + gap_sigma spreads
     tolerance = 0.04            # candidate gap beyond touching, fraction of the smallest radius
 """
@@ -238,14 +248,20 @@ class DetectOptions:
     gradient's own noise;
     min_votes: a centre candidate holds this fraction of a full rim's votes;
     min_coverage: share of a disk's in-image rays that see its rim; max_residual:
-    RMS rim residual, fraction of the smallest radius. contact_sigma, contact_level:
+    RMS rim residual, fraction of the smallest radius; rim_low, consensus_px (single
+    layout, ``photoforce.detect.rims``): rim candidates where a ray falls ``rim_low`` of
+    the way from the gap to the disk level, and the consensus circle's inlier distance
+    (px; 1 % of the radius where that is more). contact_sigma, contact_level:
     a pixel is lit when its local mean departs from its grain's unloaded level by at
     least ``contact_sigma`` × the noise and ``contact_sigma`` × the texture of the
     flattest grains, that at most ``contact_level`` × the frame's fringe amplitude
     (``photoforce.contacts.lit_levels``); contact_share: a contact side is loaded when
-    that share of its evidence square is lit; gap_sigma: a pair's rim gap is at most the
-    touching gap plus ``gap_sigma`` robust spreads; tolerance: candidate gap beyond
-    touching, fraction of the smallest radius.
+    that share of its evidence square is lit; unloaded_quantile, flat_quantile, washed:
+    a grain's unloaded level is that quantile of its local means, the flattest grains
+    (``flat_quantile`` of the grains' spreads) set the texture, and a grain ``washed``
+    × the amplitude off the field's unloaded level is washed out; gap_sigma: a pair's rim
+    gap is at most the touching gap plus ``gap_sigma`` robust spreads; tolerance:
+    candidate gap beyond touching, fraction of the smallest radius.
     """
 
     edge_sigma: float = 5.0
@@ -253,15 +269,21 @@ class DetectOptions:
     min_votes: float = 0.25
     min_coverage: float = 0.3
     max_residual: float = 0.04
+    rim_low: float = 0.25
+    consensus_px: float = 1.0
     contact_sigma: float = 3.0
     contact_level: float = 0.05
     contact_share: float = 0.5
+    unloaded_quantile: float = 0.05
+    flat_quantile: float = 0.1
+    washed: float = 0.25
     gap_sigma: float = 4.0
     tolerance: float = 0.04
 
 
-SHARES = ("edge_contrast", "min_votes", "min_coverage", "max_residual", "contact_level",
-          "contact_share", "tolerance")  # DetectOptions fields that are fractions (<= 1)
+SHARES = ("edge_contrast", "min_votes", "min_coverage", "max_residual", "rim_low",
+          "contact_level", "contact_share", "unloaded_quantile", "flat_quantile", "washed",
+          "tolerance")  # DetectOptions fields that are fractions (<= 1)
 
 
 def _detect_options(table: dict[str, Any], source: str) -> DetectOptions:

@@ -62,9 +62,6 @@ REGION = 0.3  # side of the evidence square, fraction of the grain's radius
 RIM_EXCLUDE_PX = 1.5  # the square starts this far inside the rim (the disk outline)
 GAP_SIGMA_FLOOR_PX = 0.02  # the spread is at least this (sub-pixel precision of a rim fit)
 GAP_RING = 0.25  # noise is judged in the gaps up to this fraction of the smallest radius out
-UNLOADED_QUANTILE = 0.05  # a grain's unloaded level: this quantile of its local means
-WASHED = 0.25  # washed out: unloaded level this share of the amplitude off (see lit_share_map)
-FLAT_QUANTILE = 0.1  # the flattest grains (this quantile of their spread) show the texture
 IQR_TO_SIGMA = 1.349  # interquartile range of a normal distribution per unit σ
 DISK_RINGS = 8  # a grain's levels are sampled on this many rings (about 200 points)
 SQUARE_SAMPLES = 12  # an evidence square's lit share is judged on this many points a side
@@ -221,35 +218,36 @@ def _square_points(cx, cy, r, beta, m=SQUARE_SAMPLES):
     return sx[:, None] + side[:, None] * du, sy[:, None] + side[:, None] * dv
 
 
-def _unloaded_levels(local, x, y, r, dark, gap_level):
+def _unloaded_levels(local, x, y, r, dark, gap_level, opts):
     """Each grain's unloaded level in the local-mean image, the frame's 1st and 99th
     percentile of grain local means (lo, hi) and the texture of the flattest grains.
 
     Each grain is sampled at about 200 points inside r − 2 px (:func:`_disk_points`).
-    Its unloaded level is the ``UNLOADED_QUANTILE`` of its samples from the dark end
-    (dark field) or the bright end. A grain washed out all over is judged against the
-    field's own unloaded level instead: in a dark field, lo (the extinction is
-    uniform), where the grain's level is ``WASHED`` A above it; in a bright field, the
-    gaps' level, where the gaps show the full light (as bright as the brightest grains)
-    and the grain's level is ``WASHED`` A below it (a bright field behind dark gaps
-    says nothing: a dim disk is not told from a washed-out one).
+    Its unloaded level is the ``opts.unloaded_quantile`` (``[detect]``) of its samples
+    from the dark end (dark field) or the bright end. A grain washed out all over is
+    judged against the field's own unloaded level instead: in a dark field, lo (the
+    extinction is uniform), where the grain's level is ``opts.washed`` A above it; in a
+    bright field, the gaps' level, where the gaps show the full light (as bright as the
+    brightest grains) and the grain's level is ``opts.washed`` A below it (a bright
+    field behind dark gaps says nothing: a dim disk is not told from a washed-out one).
+    The texture is the ``opts.flat_quantile`` of the grains' robust spreads.
     """
     u, v = _disk_points()
     inner = np.maximum(r - 2.0, 1.0)[:, None]
     samples = _sample(local, x[:, None] + inner * u, y[:, None] + inner * v)
     finite = samples[np.isfinite(samples)]
     lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 0.0)
-    q = _row_quantiles(samples, (UNLOADED_QUANTILE if dark else 1 - UNLOADED_QUANTILE,
-                                 0.25, 0.75))
+    quantile = opts.unloaded_quantile if dark else 1 - opts.unloaded_quantile
+    q = _row_quantiles(samples, (quantile, 0.25, 0.75))
     amplitude = hi - lo
     if dark:
-        refs = np.where(q[:, 0] - lo > WASHED * amplitude, lo, q[:, 0])
-    elif gap_level >= hi - WASHED * amplitude:
-        refs = np.where(gap_level - q[:, 0] > WASHED * amplitude, gap_level, q[:, 0])
+        refs = np.where(q[:, 0] - lo > opts.washed * amplitude, lo, q[:, 0])
+    elif gap_level >= hi - opts.washed * amplitude:
+        refs = np.where(gap_level - q[:, 0] > opts.washed * amplitude, gap_level, q[:, 0])
     else:
         refs = q[:, 0]
     spread = (q[:, 2] - q[:, 1]) / IQR_TO_SIGMA  # robust σ of each grain's local means
-    texture = float(np.nanpercentile(spread, FLAT_QUANTILE * 100)) if len(x) else 0.0
+    texture = float(np.nanpercentile(spread, opts.flat_quantile * 100)) if len(x) else 0.0
     return refs, lo, hi, texture
 
 
@@ -261,7 +259,7 @@ def lit_levels(fringe_image: np.ndarray, x, y, r, scene: Scene, noise: float, *,
     The local mean is a box of a tenth of the smallest radius (at least 3 px). A pixel of
     grain k is lit when its local mean departs from grain k's unloaded level
     (:func:`_unloaded_levels`) by at least τ = max(contact_sigma σ, min(contact_sigma t,
-    contact_level A)): t the texture of the flattest grains (the ``FLAT_QUANTILE`` of
+    contact_level A)): t the texture of the flattest grains (the ``flat_quantile`` of
     the grains' robust spreads of local means), A the frame's fringe amplitude (1st to
     99th percentile of all grains' local means). ``gaps``: the gaps' mask
     (:func:`background_noise`) where the caller has it. Returns the local-mean image,
@@ -274,7 +272,7 @@ def lit_levels(fringe_image: np.ndarray, x, y, r, scene: Scene, noise: float, *,
     gaps = local[_gap_mask(image.shape, x, y, r) if gaps is None else gaps]
     gap_level = float(np.median(gaps[::max(1, gaps.size // 250_000)])) if gaps.size else np.nan
     refs, lo, hi, texture = _unloaded_levels(local, x, y, r, scene.polariscope.endswith("dark"),
-                                             gap_level)
+                                             gap_level, scene.detect)
     k = scene.detect.contact_sigma
     tau = max(k * noise, min(k * texture, scene.detect.contact_level * (hi - lo)))
     return local, refs, {"lit_threshold": float(tau), "fringe_amplitude": float(hi - lo),

@@ -201,7 +201,7 @@ def _fit_disks(image, scene: Scene):
     if inverted:
         image, background = 1.0 - image, 1.0 - disk
     # a rim: that slope, and a disk well above the gap (not a dark patch between bright bars)
-    test = RimTest(edge_threshold, opts.edge_sigma * noise)
+    test = RimTest(edge_threshold, opts.edge_sigma * noise, opts.rim_low, opts.consensus_px)
     single = scene.layout == "single"
     if single:  # fringes make the dark class no gap level: measure it on the best candidates
         best = np.argsort(-cand[:, 3], kind="stable")[:GAP_PROBE]

@@ -26,16 +26,24 @@ import numpy as np
 N_RAYS = 72  # rays per rim fit
 PAD_PX = 3.0  # px sampled beyond the window to judge the levels on each side
 N_TRIPLES = 48  # ray triples tried by the consensus fit
-INLIER_PX = 1.0  # consensus inlier distance (px), at least; 1 % of the radius for large disks
 
 
 @dataclass(frozen=True)
 class RimTest:
     """What a rim crossing must show: a ``slope`` (full-scale fraction per px) at the
-    crossing, and a disk level at least ``step`` (full-scale fraction) above the gap."""
+    crossing, and a disk level at least ``step`` (full-scale fraction) above the gap;
+    with per-ray levels, where candidates are sought (``low`` of the way from the gap to
+    the disk's level) and how near a consensus circle its points lie (``inlier_px``, or
+    1 % of the radius where that is more)."""
 
     slope: float
     step: float
+    low: float = 0.25
+    inlier_px: float = 1.0
+
+    def reach(self, radius):
+        """Consensus inlier distance (px) for disks of ``radius`` (px, array)."""
+        return np.maximum(self.inlier_px, 0.01 * np.asarray(radius))
 
 
 @dataclass
@@ -100,8 +108,8 @@ def _crossings(prof, level, gap, test, step, k_pad, local):
     """First and outermost qualifying rim crossing per ray.
 
     Candidates are the falling crossings of the half level between the disk's level and
-    the gap; with ``local`` (fringes and shading inside the disks), of the level a
-    quarter of the way from the gap to the disk's level, each then moved to the half level
+    the gap; with ``local`` (fringes and shading inside the disks), of the level
+    ``test.low`` of the way from the gap to the disk's level, each then moved to the half level
     between the gap and the brightest of the ``2 PAD_PX`` inside it: the rim's own step,
     not the shading before it. A crossing between samples k and k + 1 qualifies when the
     slope there is at least ``test.slope``, the step (disk level less gap level) at least
@@ -111,7 +119,7 @@ def _crossings(prof, level, gap, test, step, k_pad, local):
     per crossing the slope, that darkest value and the step (n, rays, 2).
     """
     n, n_rays, n_s = prof.shape
-    frac_level = 0.25 if local else 0.5
+    frac_level = test.low if local else 0.5
     threshold = (gap + frac_level * (level - gap)).astype(np.float32)[..., None]  # (n, 1, 1)
     above = prof >= threshold
     i, j, k = np.nonzero(above[:, :, k_pad:n_s - k_pad - 1] & ~above[:, :, k_pad + 1:n_s - k_pad])
@@ -222,23 +230,23 @@ def _circle3(p):
     return np.stack((ux, uy), -1), np.hypot(ax - ux, ay - uy)
 
 
-def consensus(x, y, ok, r_range):
+def consensus(x, y, ok, r_range, test):
     """One rim point per ray, chosen by the circle most rays agree with.
 
     ``x, y, ok``: (n, rays, 2) candidate points (first, outermost crossing). Each
     fixed ray triple, with the first or the outermost crossings, gives a circle (radius
     within ``r_range``); the one with the most rays having a candidate within
-    ``INLIER_PX`` (1 % of the radius for large disks) wins. Returns x, y (n, rays),
+    ``test.reach`` wins. Returns x, y (n, rays),
     ``ok`` (n, rays) and which candidate was taken: per ray the one nearest that circle,
     where within three times that reach (the final fit trims the outliers further).
     Disks without a usable triple keep their first crossings.
     """
-    parts = [_consensus_block(x[a:a + 512], y[a:a + 512], ok[a:a + 512], r_range)
+    parts = [_consensus_block(x[a:a + 512], y[a:a + 512], ok[a:a + 512], r_range, test)
              for a in range(0, len(x), 512)]  # blocks bound the (n, T, rays, 2) arrays
     return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
 
 
-def _consensus_block(x, y, ok, r_range):
+def _consensus_block(x, y, ok, r_range, test):
     """:func:`consensus` of one block of disks."""
     n, n_rays, _ = x.shape
     tri = _triples(n_rays, N_TRIPLES)
@@ -253,7 +261,7 @@ def _consensus_block(x, y, ok, r_range):
         d = np.abs(np.hypot(pts[:, None, :, :, 0] - centre[:, :, None, None, 0],
                             pts[:, None, :, :, 1] - centre[:, :, None, None, 1])
                    - radius[:, :, None, None])  # (n, T, rays, 2)
-        reach = np.maximum(INLIER_PX, 0.01 * radius)[:, :, None, None]
+        reach = test.reach(radius)[:, :, None, None]
         votes = ((d <= reach) & ok[:, None]).any(-1).sum(-1)
         votes = np.where(usable, votes, -1)
         k = np.argmax(votes, axis=1)
@@ -268,14 +276,14 @@ def _consensus_block(x, y, ok, r_range):
     d = np.where(ok, d, np.inf)
     pick = np.argmin(d, axis=2)  # (n, rays)
     near = np.take_along_axis(d, pick[..., None], 2)[..., 0]
-    reach = 3 * np.maximum(INLIER_PX, 0.01 * best_r)[:, None]  # the final fit trims further
+    reach = 3 * test.reach(best_r)[:, None]  # the final fit trims further
     pick = np.where(found[:, None], pick, 0)
     keep = np.where(found[:, None], near <= reach, ok[..., 0])
     take = lambda a: np.take_along_axis(a, pick[..., None], 2)[..., 0]  # noqa: E731
     return take(x), take(y), keep, pick
 
 
-def _choose(x, y, ok, width, r_range, robust):
+def _choose(x, y, ok, width, r_range, test, robust):
     """One candidate per ray: the first crossing, unless ``robust`` and the disk's rays
     disagree (two crossings more than half a px apart, or first crossings off a circle by
     more than the consensus reach): then the :func:`consensus` choice. Returns x, y, ok,
@@ -285,9 +293,9 @@ def _choose(x, y, ok, width, r_range, robust):
     resid = np.abs(np.hypot(x0 - cx[:, None], y0 - cy[:, None]) - r[:, None])
     rms = np.sqrt(np.where(ok0, resid**2, 0).sum(1) / np.maximum(ok0.sum(1), 1))
     split = np.hypot(x[..., 1] - x0, y[..., 1] - y0) > 0.5
-    hard = robust & ((split & ok0).any(1) | ~(rms <= np.maximum(INLIER_PX, 0.01 * r)))
+    hard = robust & ((split & ok0).any(1) | ~(rms <= test.reach(r)))
     if hard.any():
-        xs, ys, keep, pick = consensus(x[hard], y[hard], ok[hard], r_range)
+        xs, ys, keep, pick = consensus(x[hard], y[hard], ok[hard], r_range, test)
         x0, y0, w0 = x0.copy(), y0.copy(), w0.copy()
         x0[hard], y0[hard], ok0[hard] = xs, ys, keep
         w0[hard] = np.take_along_axis(width[hard], pick[..., None], 2)[..., 0]
@@ -306,7 +314,7 @@ def refine(image, centres, radii, half_window, test, gap, bounds, r_range,
     x, y, ok, inside, gap, width = rim_points(image, centres, radii, half_window,
                                               test, gap, bounds, n_rays,
                                               measure_gap=measure_gap, local=local)
-    x, y, ok, width = _choose(x, y, ok, width, r_range, local)
+    x, y, ok, width = _choose(x, y, ok, width, r_range, test, local)
     cx, cy, r = fit_circles(x, y, ok)
     resid = np.abs(np.hypot(x - cx[:, None], y - cy[:, None]) - r[:, None])
     fitted = np.isfinite(r)
