@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -157,12 +158,15 @@ def photoforce_pass(frames, source, variants) -> dict:
     for variant in variants:
         for label, preset, changes in points:
             acc = {"errors": [], "own": [], "cpu": 0.0, "wall": 0.0, "grains": 0,
-                   "by_frame": {}, "own_by_frame": {}}
+                   "by_frame": {}, "own_by_frame": {}, "by_grain": {}, "own_by_grain": {}}
             for fr in frames:
                 res = photoforce_point(fr, fr.images[source], source, variant, preset,
                                        {**sampling, **changes})
                 acc["by_frame"][fr.name] = res["errors"]
                 acc["own_by_frame"][fr.name] = res["own"]
+                for gid, err, own in zip(fr.chosen, res["errors"], res["own"], strict=True):
+                    acc["by_grain"][fr.name, gid] = err
+                    acc["own_by_grain"][fr.name, gid] = own
                 for key in ("errors", "own", "cpu", "wall", "grains"):
                     acc[key] += res[key]
             out[variant, label] = acc
@@ -211,10 +215,11 @@ def score_peer(frames, results, convert) -> dict:
         beta, f_n, f_t = convert(res)
         key = (res["variant"], res["budget"])
         acc = out.setdefault(key, {"errors": [], "cpu": 0.0, "wall": 0.0, "grains": 0,
-                                   "evals": [], "by_frame": {}})
+                                   "evals": [], "by_frame": {}, "by_grain": {}})
         err = rf.vector_errors(rf.truth_rows(fr, res["grain"]), beta, f_n, f_t)
         acc["errors"].append(err)
         acc["by_frame"].setdefault(fr.name, []).append(err)
+        acc["by_grain"][fr.name, res["grain"]] = err
         acc["cpu"] += res["cpu"]
         acc["wall"] += res["wall"]
         acc["grains"] += 1
@@ -227,27 +232,30 @@ def pepe_convert(res):
 
 
 # --------------------------------------------------------------------------- PeGS2
+def pegs_grains(frames, n_grains) -> list[tuple[rf.Frame, int]]:
+    """PeGS's few grains: the first chosen grain of every frame, then the second, …"""
+    order = [(k, fr, gid) for fr in frames for k, gid in enumerate(fr.chosen)]
+    return [(fr, gid) for _, fr, gid in sorted(order, key=lambda t: t[0])][:n_grains]
+
+
 def run_pegs(frames, source, n_grains, budgets, octave, pegs_dir, workdir: Path):
-    """PeGS2's solver on the first ``n_grains`` chosen grains (given contacts)."""
+    """PeGS2's solver on ``pegs_grains`` (given contacts)."""
     from scipy.io import savemat
 
     items, meta = [], {}
-    for fr in frames:
-        for gid in fr.chosen:
-            if len(items) >= n_grains:
-                break
-            g = fr.grains.loc[fr.grains["id"] == gid].iloc[0]
-            r = int(np.floor(g["r_px"] + 0.5))  # contactDetect: r = round(r), crop at round(x-r)
-            c0 = int(np.floor(g["x_px"] + 1 - r + 0.5)) - 1  # MATLAB's 1-based pixel coordinates
-            r0 = int(np.floor(g["y_px"] + 1 - r + 0.5)) - 1
-            yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-            crop = fr.images[source][r0:r0 + 2 * r + 1, c0:c0 + 2 * r + 1] * (
-                np.hypot(xx, yy) <= r)
-            beta = fr.contacts.loc[fr.contacts["i"] == gid, "beta"].to_numpy(float)
-            key = len(items) + 1
-            meta[key] = (fr.name, gid, beta)
-            items.append({"id": key, "crop": crop, "betas": beta[None, :], "rm": r * rf.MPP,
-                          "fsigma": rf.FS, "start": fr.force_scale})
+    for fr, gid in pegs_grains(frames, n_grains):
+        g = fr.grains.loc[fr.grains["id"] == gid].iloc[0]
+        r = int(np.floor(g["r_px"] + 0.5))  # contactDetect: r = round(r), crop at round(x-r)
+        c0 = int(np.floor(g["x_px"] + 1 - r + 0.5)) - 1  # MATLAB's 1-based pixel coordinates
+        r0 = int(np.floor(g["y_px"] + 1 - r + 0.5)) - 1
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        crop = fr.images[source][r0:r0 + 2 * r + 1, c0:c0 + 2 * r + 1] * (
+            np.hypot(xx, yy) <= r)
+        beta = fr.contacts.loc[fr.contacts["i"] == gid, "beta"].to_numpy(float)
+        key = len(items) + 1
+        meta[key] = (fr.name, gid, beta)
+        items.append({"id": key, "crop": crop, "betas": beta[None, :], "rm": r * rf.MPP,
+                      "fsigma": rf.FS, "start": fr.force_scale})
     if not items:
         return []
     arr = np.empty(len(items), dtype=[(k, object) for k in items[0]])
@@ -311,7 +319,7 @@ def convention_check(frames) -> float:
 
 
 # --------------------------------------------------------------------------- tables
-def rows_of(source, tool, scored, ref_cpu, own=False) -> list[dict]:
+def rows_of(source, tool, scored, ref_cpu, own=False, subset=()) -> list[dict]:
     rows = []
     for (variant, budget), acc in scored.items():
         key = "own" if own else "errors"
@@ -322,12 +330,25 @@ def rows_of(source, tool, scored, ref_cpu, own=False) -> list[dict]:
                "grains": acc["grains"], "cpu_vs_photoforce": cpu / ref_cpu.get(variant, np.nan)}
         frames = acc["own_by_frame" if own else "by_frame"]
         row["by_frame"] = {name: rf.summary(errs) for name, errs in frames.items()}
+        grains = acc["own_by_grain" if own else "by_grain"]
+        row["on_pegs_grains"] = rf.summary([grains[k] for k in subset if k in grains])
         if "evals" in acc:
             row["evals_median"] = float(np.median(acc["evals"]))
         if "cpu_runs" in acc:
             row["cpu_runs_s_per_grain"] = [c / max(acc["grains"], 1) for c in acc["cpu_runs"]]
         rows.append(row)
     return rows
+
+
+def print_subset(rows: list[dict], subset) -> None:
+    """The tools on PeGS's few grains only (PeGS runs on a subset)."""
+    pick = {("photoforce", "balanced"), ("photoforce own fit", "balanced"), ("pepe", "1000"),
+            ("pepe", "10000"), ("PeGS2", "200")}
+    parts = [f"{r['tool']} {r['budget']} {100 * r['on_pegs_grains']['median']:.2f} % / "
+             f"{100 * r['on_pegs_grains']['p95']:.1f} %" for r in rows
+             if r["variant"] == "given" and (r["tool"], r["budget"]) in pick]
+    n = rows[0]["on_pegs_grains"]["contacts"] if rows else 0
+    print(f"  on PeGS's {len(subset)} grains ({n} contacts), given contacts: " + "; ".join(parts))
 
 
 def print_table(source: str, rows: list[dict]) -> None:
@@ -356,7 +377,8 @@ def markdown(report: dict) -> str:
     def cell(r):
         if r is None:
             return "– | – | –"
-        return (f"{100 * r['median']:.2f} % / {100 * r['p95']:.0f} % | "
+        p95 = 100 * r["p95"]
+        return (f"{100 * r['median']:.2f} % / {p95:.{1 if p95 < 10 else 0}f} % | "
                 f"{r['cpu_s_per_grain']:.3f} | {r['cpu_vs_photoforce']:.1f}×")
 
     lines = ["| source | tool, budget | given contacts: median / p95 | CPU s/grain | × pf "
@@ -386,8 +408,8 @@ def main(argv=None):
     ap.add_argument("--python", default="/tmp/pepe-venv/bin/python", help="pepe venv's python")
     ap.add_argument("--octave", default="octave")
     ap.add_argument("--pegs-dir", default="/tmp/pegs2", help="PeGS2's fetched copy")
-    ap.add_argument("--pegs-grains", type=int, default=2, help="per source; 0: no PeGS")
-    ap.add_argument("--pegs-budgets", default="5,200", help="PeGS MaxIter (default 200)")
+    ap.add_argument("--pegs-grains", type=int, default=3, help="per source; 0: no PeGS")
+    ap.add_argument("--pegs-budgets", default="1,200", help="PeGS MaxIter (default 200)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-check", action="store_true")
     ap.add_argument("--photoforce", default=None, help="folder holding the photoforce to race")
@@ -441,21 +463,28 @@ def main(argv=None):
                 acc["wall"] = 0.5 * (acc["wall"] + after[key]["wall"])
             ref = {v: before[v, "balanced"]["cpu"] / max(before[v, "balanced"]["grains"], 1)
                    for v in variants}
-            rows = rows_of(source, "photoforce", before, ref)
-            rows += rows_of(source, "photoforce own fit", before, ref, own=True)
-            rows += rows_of(source, "pepe", scored, ref)
+            subset = [(fr.name, gid) for fr, gid in pegs_grains(frames, args.pegs_grains)]
+            rows = rows_of(source, "photoforce", before, ref, subset=subset)
+            rows += rows_of(source, "photoforce own fit", before, ref, own=True, subset=subset)
+            rows += rows_of(source, "pepe", scored, ref, subset=subset)
             if pegs_ok and "given" in variants:
                 pegs = run_pegs(frames, source, args.pegs_grains, pegs_budgets, args.octave,
                                 args.pegs_dir, work)
-                rows += rows_of(source, "PeGS2", score_peer(frames, pegs, pegs_convert), ref)
+                rows += rows_of(source, "PeGS2", score_peer(frames, pegs, pegs_convert), ref,
+                                subset=subset)
             print_table(source, rows)
+            if pegs_ok:
+                print_subset(rows, subset)
             print(f"  load average after: {load()}; {time.perf_counter() - started:.0f} s so far")
             report["rows"] += rows
     pepe.close()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     report["load_end"] = load()
     report["wall_seconds"] = time.perf_counter() - started
+    report["cpu_seconds"] = time.process_time() + children.ru_utime + children.ru_stime
     out.write_text(json.dumps(report, indent=2, default=float) + "\n")
-    print(f"\nrace took {report['wall_seconds'] / 60:.1f} min wall; "
+    print(f"\nrace took {report['wall_seconds'] / 60:.1f} min wall, "
+          f"{report['cpu_seconds'] / 60:.1f} min CPU (pepe and Octave included); "
           f"load average {report['load_end']}; wrote {out}")
 
 

@@ -15,8 +15,10 @@ Modes
     pepe's own synthetic round trip, as in its test
     ``pepe/test/test_synthetic_force_solve.py`` (5 disks of r ≈ 175 px in a cross-shaped
     channel, fSigma = 100, 1e4 px/m; ``initialForceSolve`` then ``forceOptimize`` with
-    the test's settings, from flat 0.1 N starts). Writes, per particle, the true and
-    fitted (F, α, β) and whether each of the test's three tolerance checks passes.
+    the test's settings, from flat 0.1 N starts). The scene, settings and tolerances
+    are read from the installed test's source at run time (none are copied here).
+    Writes, per particle, the true and fitted (F, α, β) and whether each of the
+    test's three tolerance checks passes.
 ``render``
     Draws frames with pepe's generator ``genSyntheticResponse`` (dark field), summed
     over the grains and clipped as in pepe's test (``np.abs``).
@@ -51,49 +53,67 @@ def stage_evals(budget: int) -> list[int]:
     return [max(int(round(budget * s)), 1) for s in STAGE_SHARE]
 
 
+def _test_values() -> dict:
+    """The scene, settings and tolerances of pepe's own (disabled) synthetic test, read
+    from the installed pepe's source at run time: its assignments, in order."""
+    import ast
+    import inspect
+
+    from pepe.preprocess import crossMask
+    from pepe.test import test_synthetic_force_solve as test
+
+    func = ast.parse(inspect.getsource(test.test_synthetic_force_solve_brightfield)).body[0]
+    values = {"np": np, "crossMask": crossMask}
+    for node in func.body:
+        if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name):
+            name = node.targets[0].id
+            if name in ("photoelasticChannel", "compositeImage"):
+                continue
+            try:
+                values[name] = eval(compile(ast.Expression(node.value), "pepe test", "eval"),
+                                    values)
+            except Exception:  # noqa: BLE001 - a step of the test that is not a value
+                continue
+    return values
+
+
 def check(out_path: str) -> None:
     """pepe's synthetic round trip, with its own test's scene, settings and tolerances."""
     from pepe.analysis import forceOptimize, initialForceSolve
-    from pepe.preprocess import crossMask
     from pepe.simulate import genSyntheticResponse
     from pepe.utils import preserveOrderSort
 
-    f_sigma, px_per_m, bright = 100.0, 10000.0, False
-    shape = (1024, 1280, 3)
-    mask = crossMask(shape, xlim=np.array([460, 810]), ylim=np.array([350, 700]))
-    centers = np.array([[524, 257], [524, 605], [524, 955], [175, 635], [870, 635]], float)
-    radii = np.array([175, 174, 173, 171, 172])
-    forces = [[.08, .1, .4], [.4, .05, .32, .39], [.06, .05, .05], [.37, .15], [.35, .16]]
-    betas = [[0., np.pi, np.pi / 2], [.1, np.pi / 2, -np.pi / 2, np.pi - .1],
-             [-np.pi / 2, 0., np.pi], [-.1, np.pi / 2], [-np.pi + .1, np.pi / 2]]
-    alphas = [[0., 0., 0.], [-.6, 0., 0., .6], [0., 0., 0.], [0., .6], [-.6, 0.]]
+    t = _test_values()
+    f_sigma, px_per_m, bright = t["fSigma"], t["pxPerMeter"], t["brightfield"]
+    shape, centers, radii = t["imageShape"], t["centers"], t["radii"]
+    forces, betas, alphas = t["forces"], t["betas"], t["alphas"]
     image = np.zeros(shape[:2])
     for k in range(len(centers)):
         image += genSyntheticResponse(np.array(forces[k]), np.array(alphas[k]),
                                       np.array(betas[k]), f_sigma, radii[k], px_per_m, bright,
                                       imageSize=shape[:2], center=centers[k])
     image = np.abs(image)
-    kwargs = {"maxEvals": [100, 100, 100], "method": "nelder", "parametersToFit": STAGES,
-              "allowRemoveForces": True, "useTolerance": False, "allowAddForces": True,
-              "minForceThreshold": .001, "localizeAlphaOptimization": False,
-              "imageScaleFactor": .5, "forceBalanceWeighting": .05}
     cpu, wall = time.process_time(), time.perf_counter()
-    f0, a0, b0 = initialForceSolve(image, centers, radii, f_sigma, px_per_m, 10, 1,
-                                   contactMaskRadius=50, boundaryMask=mask, ignoreBoundary=False)
+    f0, a0, b0 = initialForceSolve(image, centers, radii, f_sigma, px_per_m,
+                                   t["contactPadding"], t["g2MaskPadding"],
+                                   contactMaskRadius=t["contactMaskRadius"],
+                                   boundaryMask=t["maskArr"], ignoreBoundary=False)
     rows = []
     for k in range(len(centers)):
         f, b, a, _ = forceOptimize(np.zeros(len(f0[k])) + .1, b0[k], a0[k], radii[k], centers[k],
-                                   image, f_sigma, px_per_m, bright, **kwargs)
-        row = {"particle": k, "F_true": forces[k], "alpha_true": alphas[k],
-               "beta_true": betas[k], "F": list(map(float, f)), "alpha": list(map(float, a)),
-               "beta": list(map(float, b)), "n_found": len(f), "n_true": len(forces[k])}
+                                   image, f_sigma, px_per_m, bright, **t["optimizationKwargs"])
+        row = {"particle": k, "F_true": list(forces[k]), "alpha_true": list(alphas[k]),
+               "beta_true": list(betas[k]), "F": list(map(float, f)),
+               "alpha": list(map(float, a)), "beta": list(map(float, b)),
+               "n_found": len(f), "n_true": len(forces[k])}
         row["count_ok"] = len(f) == len(forces[k]) and len(a) == len(alphas[k])
         if row["count_ok"]:  # the test's own three checks (signed differences, as written)
-            row["force_ok"] = bool(np.all(preserveOrderSort(forces[k], f) - forces[k] <= .1))
-            row["beta_ok"] = bool(np.all(
-                preserveOrderSort(betas[k], b, periodic=True) - betas[k] <= .05))
-            row["alpha_ok"] = bool(np.all(
-                preserveOrderSort(alphas[k], a, periodic=True) - alphas[k] <= .5))
+            row["force_ok"] = bool(np.all(preserveOrderSort(forces[k], f) - forces[k]
+                                          <= t["forceErrorTolerance"]))
+            row["beta_ok"] = bool(np.all(preserveOrderSort(betas[k], b, periodic=True)
+                                         - betas[k] <= t["betaErrorTolerance"]))
+            row["alpha_ok"] = bool(np.all(preserveOrderSort(alphas[k], a, periodic=True)
+                                          - alphas[k] <= t["alphaErrorTolerance"]))
         rows.append(row)
     seconds = {"cpu": time.process_time() - cpu, "wall": time.perf_counter() - wall}
     _dump(out_path, {"particles": rows, "seconds_with_compile": seconds})
