@@ -33,6 +33,27 @@ LOCK_NAME = ".photoforce.lock"
 MANIFEST_NAME = "run.json"
 FRAME_DIRS = ("frames", "tables")
 
+_HELD_LOCKS: set[int] = set()  # descriptors of the locks this process holds
+
+
+def _drop_held_locks_in_child() -> None:
+    """In a forked child: close the inherited lock descriptors.
+
+    A ``flock`` belongs to the open file, which a fork shares: a pool worker forked
+    during a run would otherwise keep the output folder locked after the run ends.
+    Closing the child's copy leaves the parent's lock in place.
+    """
+    for fd in _HELD_LOCKS:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD_LOCKS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_drop_held_locks_in_child)
+
 
 def check_out_dir(folder: Path, out_dir: Path) -> None:
     """One-line errors for an output folder that cannot be one.
@@ -51,8 +72,9 @@ class RunLock:
     """An exclusive lock on an output folder for the duration of a run (a context manager).
 
     A second run on the same folder gets a one-line :class:`OutputError` at once.
-    The lock is the kernel's (``flock``): a killed run leaves no lock behind. On
-    systems without ``fcntl`` no lock is taken.
+    The lock is the kernel's (``flock``): a killed run leaves no lock behind, and
+    processes forked while it is held (pool workers) do not keep it. On systems
+    without ``fcntl`` no lock is taken.
     """
 
     def __init__(self, out_dir: Path):
@@ -80,6 +102,7 @@ class RunLock:
             raise OutputError(f"{display(self.path.parent)}: another photoforce run (pid "
                               f"{holder}) is writing this folder; wait for it or use another "
                               "--out") from None
+        _HELD_LOCKS.add(self._fh.fileno())
         self._fh.seek(0)
         self._fh.truncate()
         self._fh.write(str(os.getpid()))
@@ -88,6 +111,7 @@ class RunLock:
 
     def __exit__(self, *exc):
         if self._fh is not None:
+            _HELD_LOCKS.discard(self._fh.fileno())
             self._fh.close()  # closing releases the flock
             self._fh = None
 

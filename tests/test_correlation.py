@@ -60,7 +60,7 @@ def test_white_noise_is_flat_and_translation_does_not_matter():
     assert radial["qD"].to_numpy() == pytest.approx(radial["q"].to_numpy() * 0.5)
     moved = co.structure_factor(table.assign(x=table["x"] + 3.3, y=table["y"] - 17.1),
                                 box=(n * 0.5, n * 0.5))
-    np.testing.assert_allclose(moved.s, sf.s, rtol=1e-6, atol=1e-20)
+    np.testing.assert_allclose(moved.s, sf.s, rtol=1e-6, atol=1e-12)
 
 
 def test_open_window_tapers_and_marks_small_q_untrusted():

@@ -44,11 +44,11 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
                                           scene.friction)
     c = contacts.copy()
     c["f_n"], c["f_t"], c["f_n_err"], c["f_t_err"], c["sides"] = f_n, f_t, e_n, e_t, sides
-    c["f_n_fit"], c["f_t_fit"] = np.nan, np.nan
+    own_n, own_t = np.full(len(c), np.nan), np.full(len(c), np.nan)  # each grain's own fit
     for fit, rr in zip(fits, rows, strict=True):
         if fit.theta is not None:
-            c.loc[rr, "f_n_fit"] = fit.f_n
-            c.loc[rr, "f_t_fit"] = fit.f_t
+            own_n[rr], own_t[rr] = fit.f_n, fit.f_t
+    c["f_n_fit"], c["f_t_fit"] = own_n, own_t
     c["solved"] = np.isfinite(c["f_n"].to_numpy())
     c["flag"] = _contact_flags(c, dict(zip(grains["id"], (f.flag for f in fits), strict=True)))
 
@@ -79,9 +79,9 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     if patches:
         g.attrs["model_patches"] = patches
     net = np.full(len(g), np.nan)
-    vectors = force_vectors(c)
+    vectors, reconciled_n = force_vectors(c), c["f_n"].to_numpy()
     for k, rr in enumerate(rows):
-        total = c["f_n"].to_numpy()[rr].sum()
+        total = reconciled_n[rr].sum()
         if fits[k].solved and total > 0:
             net[k] = np.hypot(*vectors[rr].sum(axis=0)) / total
     g["net_force"] = net
