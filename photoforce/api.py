@@ -226,7 +226,9 @@ def reduce_frame(
         frame_name = name or (Path(source).stem if isinstance(source, str | Path) else "frame")
         frame = timed("read", load_frame, source, scene, name=name)
     frame_name = frame.name
-    grains, walls = timed("detect", detect.detect_frame, frame.particle, scene)
+    particle_source = io.display(frame.paths[-1]) if frame.paths else frame.name
+    grains, walls = timed("detect", detect.detect_frame, frame.particle, scene,
+                          source=particle_source)
     found = timed("contacts", contact_stage.find_contacts, grains, frame.fringe, scene,
                   walls=walls or None)
     grains, contacts = timed("solve", solve.solve_frame, frame.fringe, grains, found, scene,

@@ -9,6 +9,7 @@ Gaussian read noise and digitises to the bit depth, clipping at full scale
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -16,13 +17,24 @@ import numpy as np
 
 
 def gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Gaussian point-spread function of width ``sigma_px`` (px); reflecting borders."""
+    """Gaussian point-spread function of width ``sigma_px`` (px); reflecting borders.
+
+    The kernel spans ±ceil(3.5 σ) px; it is ``cv2.GaussianBlur``'s, applied by
+    ``cv2.sepFilter2D`` (the same products) from a cache of kernels per σ.
+    """
     if sigma_px <= 0:
         return np.asarray(image, dtype=float)
-    size = 2 * int(np.ceil(3.5 * sigma_px)) + 1
-    return cv2.GaussianBlur(
-        np.asarray(image, dtype=np.float64), (size, size), sigma_px, borderType=cv2.BORDER_REFLECT
-    )
+    kernel = _gaussian_kernel(float(sigma_px))
+    return cv2.sepFilter2D(np.asarray(image, dtype=np.float64), cv2.CV_64F, kernel, kernel,
+                           borderType=cv2.BORDER_REFLECT)
+
+
+@functools.lru_cache(maxsize=64)
+def _gaussian_kernel(sigma_px: float) -> np.ndarray:
+    """``cv2.getGaussianKernel`` of width ``sigma_px`` (px) over ±ceil(3.5 σ) px (float64)."""
+    kernel = cv2.getGaussianKernel(2 * int(np.ceil(3.5 * sigma_px)) + 1, sigma_px, ktype=cv2.CV_64F)
+    kernel.setflags(write=False)
+    return kernel
 
 
 @dataclass(frozen=True)

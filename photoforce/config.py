@@ -53,7 +53,7 @@ Example (every key; those with a default may be left out)::
     misfit = 0.06               # poor-fit limit of a lone grain (RMS misfit / gain)
     misfit_noise = 3.0          # a frame's limit: this × its median misfit ...
     misfit_floor = 0.02         # ... at least this ...
-    misfit_max = 0.25           # ... and at most this
+    misfit_max = 0.25           # ... and at most this beyond the image's noise (in quadrature)
     max_saturated = 0.25        # largest share of clipped pixels a fitted grain may have
     max_cond = 1.0e6            # condition number above which a fit is ill_conditioned
     min_pixels = 20             # fewest fitted pixels of a grain
@@ -64,6 +64,20 @@ Example (every key; those with a default may be left out)::
     contact_px = 3.0            # contact discs left out: radius max(contact_px,
     contact_frac = 0.1          #   contact_frac × r) (px)
     balance_weight = 0.02       # weight of the force and torque balance rows
+    oversample = 2              # sub-pixel samples per axis of the final fit
+    stride = 1                  # fit every stride-th pixel row and column ...
+    max_pixels = 6000           # ... raised until at most this many pixels are fitted
+    max_iter = 30               # LM iterations per start
+    ftol = 1.0e-7               # relative cost decrease that ends an LM run
+    coarse_ftol = 1.0e-3        # the same for the pixel-centre fit before the polish
+    coarse_stride = 2           # the pixel-centre fit's stride over the fitted pixels
+    restarts = 1                # starts screened (the start, then minima of a scale scan)
+    screen_iter = 6             # LM iterations of a screening run
+    scan = 20                   # scale scan resolution: 4 scan // 3 + 1 levels over ±25 %
+    start_levels = 24           # uniform loads scanned for the gradient-map start
+    start_keep = 1              # the gradient-map fit runs from this many of them
+    start_iter = 20             # LM iterations of a gradient-map fit ...
+    start_ftol = 1.0e-3         # ... and its relative cost tolerance
     response = "auto"           # model terms: "auto" (where the frame asks for it) | "on" | "off"
     blur = "auto"               #   camera response γ, blur σ fitted to the frame,
     bandwidth = "auto"          #   spectral bandwidth, contact width,
@@ -75,7 +89,7 @@ Example (every key; those with a default may be left out)::
 
     [detect]                    # detection and contact thresholds (DetectOptions; defaults shown)
     edge_sigma = 5.0            # an edge: smoothed gradient >= edge_sigma x the noise (of the
-                                #   pixels; in the single layout of the gradient) ...
+                                #   smoothed gradient, in both layouts) ...
     edge_contrast = 0.02        # ... and >= this fraction of the disk/gap step, per px
     min_votes = 0.25            # a centre candidate holds this fraction of a full rim's votes
     min_coverage = 0.3          # share of a disk's in-image rays that must see its rim
@@ -135,6 +149,20 @@ SOLVE_NUMBERS = {
     "contact_px": (float, 0.0, None),
     "contact_frac": (float, 0.0, 0.5),
     "balance_weight": (float, 0.0, None),
+    "oversample": (int, 1, 8),
+    "stride": (int, 1, None),
+    "max_pixels": (int, 1, None),
+    "max_iter": (int, 1, None),
+    "ftol": (float, 0.0, 1.0),
+    "coarse_ftol": (float, 0.0, 1.0),
+    "coarse_stride": (int, 1, None),
+    "restarts": (int, 1, None),
+    "screen_iter": (int, 1, None),
+    "scan": (int, 1, None),
+    "start_levels": (int, 1, None),
+    "start_keep": (int, 1, None),
+    "start_iter": (int, 1, None),
+    "start_ftol": (float, 0.0, 1.0),
 }
 SOLVE_TERMS = ("response", "blur", "bandwidth", "contact_width", "leak", "illumination",
                "residual")
@@ -243,9 +271,9 @@ class DetectOptions:
     something the image measures itself (noise, contrast, fringe amplitude, radius).
 
     edge_sigma, edge_contrast: an edge pixel's smoothed gradient (1/px) is at least
-    ``edge_contrast`` × the disk/gap step and ``edge_sigma`` × the noise: the pixel noise
-    per px of smoothing, or in the single layout (fringes dim the rims) the smoothed
-    gradient's own noise;
+    ``edge_contrast`` × the disk/gap step and ``edge_sigma`` × the noise of the smoothed
+    gradient (the pixel noise carried through the smoothing and Sobel filters), in both
+    layouts;
     min_votes: a centre candidate holds this fraction of a full rim's votes;
     min_coverage: share of a disk's in-image rays that see its rim; max_residual:
     RMS rim residual, fraction of the smallest radius; rim_low, consensus_px (single

@@ -10,7 +10,9 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 import tempfile
+import threading
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -274,6 +276,43 @@ def _complete(data: bytes, fmt: str) -> bool:
     return True  # TIFF: the decoder itself fails on missing strips
 
 
+JPEG_CORRUPT = ("Corrupt JPEG data", "Premature end of JPEG file")
+"""How libjpeg's warnings of damaged entropy-coded data begin (it decodes on regardless)."""
+
+_STDERR_LOCK = threading.Lock()
+
+
+def _decode_jpeg(data: bytes) -> tuple[np.ndarray | None, list[str]]:
+    """A JPEG decoded by OpenCV, and the warnings libjpeg wrote meanwhile (one a line).
+
+    libjpeg reports damaged data (garbled bytes in the middle of a scan) only as warnings
+    on the process's standard error and decodes on, filling in what it cannot read; OpenCV
+    gives no other access to them. File descriptor 2 is pointed at a temporary file for
+    the decode (one decode at a time), and what else was written there is passed on.
+    A process without a standard error decodes without the check.
+    """
+    with _STDERR_LOCK, tempfile.TemporaryFile() as capture:
+        if sys.stderr is not None:
+            sys.stderr.flush()
+        try:
+            saved = os.dup(2)
+        except OSError:
+            return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), []
+        try:
+            os.dup2(capture.fileno(), 2)
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        capture.seek(0)
+        text = capture.read().decode("utf-8", "replace")
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    other = [line for line in lines if not line.startswith(JPEG_CORRUPT)]
+    if other and sys.stderr is not None:
+        print("\n".join(other), file=sys.stderr)
+    return image, lines
+
+
 def read_image(path: Path) -> np.ndarray:
     """Decode an 8/16-bit PNG, TIFF or JPEG by its content; (H, W) grey or (H, W, 3) RGB."""
     try:
@@ -285,7 +324,13 @@ def read_image(path: Path) -> np.ndarray:
         raise FrameError(f"{display(path)}: not a PNG, TIFF or JPEG image (unknown content)")
     if not _complete(data, fmt):
         raise FrameError(f"{display(path)}: truncated {fmt} file")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if fmt == "JPEG":
+        image, warnings = _decode_jpeg(data)
+        corrupt = [w for w in warnings if w.startswith(JPEG_CORRUPT)]
+        if corrupt:
+            raise FrameError(f"{display(path)}: corrupt JPEG data ({corrupt[0]})")
+    else:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
         raise FrameError(f"{display(path)}: unreadable or truncated {fmt} file")
     if image.dtype not in (np.uint8, np.uint16):

@@ -37,6 +37,7 @@ import numpy as np
 
 POLARISCOPES = ("dark", "bright", "plane-dark", "plane-bright")
 ARC_NODES = 7  # quadrature nodes of a finite contact's semi-elliptic (Hertz) load
+BASIS_BLOCK = 8192  # points × contacts per block of difference_basis: its temporaries stay in cache
 
 
 def fringe_number(force, diameter, fringe_value):
@@ -62,10 +63,14 @@ def contact_vectors(beta):
 
 
 def _flamant_terms(x, y, beta, radius):
-    """ρ components and 1/|ρ|⁴ for points (P,) and contacts (K,), shapes (P, K)."""
-    x = np.asarray(x, dtype=float).reshape(-1, 1)
-    y = np.asarray(y, dtype=float).reshape(-1, 1)
-    beta = np.atleast_1d(np.asarray(beta, dtype=float)).reshape(1, -1)
+    """ρ components and 1/|ρ|⁴ for points (P,) and contacts (K,), shapes (K, P).
+
+    Contacts first: each product runs along the points (numpy's broadcasting is slow
+    over an inner axis of a few contacts).
+    """
+    x = np.asarray(x, dtype=float).reshape(1, -1)
+    y = np.asarray(y, dtype=float).reshape(1, -1)
+    beta = np.atleast_1d(np.asarray(beta, dtype=float)).reshape(-1, 1)
     rx = x - radius * np.cos(beta)
     ry = y - radius * np.sin(beta)
     rho2 = np.maximum(rx * rx + ry * ry, (1e-9 * radius) ** 2)
@@ -83,14 +88,16 @@ def stress_field(x, y, beta, f_n, f_t, radius, thickness):
     f_t = np.broadcast_to(np.asarray(f_t, dtype=float), beta.shape)
     rx, ry, inv4 = _flamant_terms(x, y, beta, radius)
     n_out, tangent = contact_vectors(beta)
-    fx = -f_n * n_out[:, 0] + f_t * tangent[:, 0]
-    fy = -f_n * n_out[:, 1] + f_t * tangent[:, 1]
+    fx = (-f_n * n_out[:, 0] + f_t * tangent[:, 0])[:, None]
+    fy = (-f_n * n_out[:, 1] + f_t * tangent[:, 1])[:, None]
     w = -(2.0 / (np.pi * thickness)) * (fx * rx + fy * ry) * inv4
     iso = f_n.sum() / (np.pi * 2.0 * radius * thickness)
-    sxx = (w * rx * rx).sum(axis=1) + iso
-    syy = (w * ry * ry).sum(axis=1) + iso
-    sxy = (w * rx * ry).sum(axis=1)
-    return np.column_stack((sxx, syy, sxy))
+    out = np.empty((rx.shape[1], 3))
+    np.sum(w * rx * rx, axis=0, out=out[:, 0])
+    np.sum(w * ry * ry, axis=0, out=out[:, 1])
+    np.sum(w * rx * ry, axis=0, out=out[:, 2])
+    out[:, :2] += iso
+    return out
 
 
 def principal_stress_difference(stress):
@@ -114,29 +121,63 @@ def difference_basis(x, y, beta, radius, half_angle=0.0):
     its own frame, so the resultant force is the point load's. Columns stay per contact.
     """
     beta = np.atleast_1d(np.asarray(beta, dtype=float))
+    x = np.asarray(x, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    nodes, spread = beta, None
     if half_angle > 0:
         k = np.arange(1, ARC_NODES + 1) * np.pi / (ARC_NODES + 1)
         delta, weight = half_angle * np.cos(k), np.sin(k) ** 2
         weight = weight / weight.sum()
         nodes = (beta[:, None] + delta[None, :]).ravel()
-        a, b = difference_basis(x, y, nodes, radius)
-        # (P, K, S, 2) node columns → per contact: Σ_s w_s R(δ_s) applied to (f_n, f_t)
-        turn = np.stack((np.stack((np.cos(delta), np.sin(delta))),
-                         np.stack((-np.sin(delta), np.cos(delta)))))  # (out, in, S)
-        n_pts = a.shape[0]
-        a = np.einsum("pksi,ois,s->pko", a.reshape(n_pts, beta.size, ARC_NODES, 2), turn, weight)
-        b = np.einsum("pksi,ois,s->pko", b.reshape(n_pts, beta.size, ARC_NODES, 2), turn, weight)
-        return a.reshape(n_pts, 2 * beta.size), b.reshape(n_pts, 2 * beta.size)
-    rx, ry, inv4 = _flamant_terms(x, y, beta, radius)
-    c, s = np.cos(beta), np.sin(beta)
-    g = (-2.0 / np.pi) * inv4
-    g_diff = g * (rx * rx - ry * ry)
-    g_xy = g * (rx * ry)
-    # F·ρ for unit f_n (F = −n̂_out) and unit f_t (F = t̂), stacked as (P, K, 2).
-    proj = np.stack((-(c * rx + s * ry), c * ry - s * rx), axis=2)
-    n_pts, n_con = rx.shape
-    a = (g_diff[:, :, None] * proj).reshape(n_pts, 2 * n_con)
-    b = (g_xy[:, :, None] * proj).reshape(n_pts, 2 * n_con)
+        # (P, K, S, 2) node columns → per contact: Σ_s w_s R(δ_s) applied to (f_n, f_t),
+        # one (S·2, 2) matrix applied to each contact's node columns (a BLAS product)
+        cos_d, sin_d = np.cos(delta), np.sin(delta)
+        turn = np.stack((np.stack((cos_d, sin_d)), np.stack((-sin_d, cos_d))))  # (out, in, S)
+        spread = (turn * weight).transpose(2, 1, 0).reshape(2 * ARC_NODES, 2)  # (S·in, out)
+    a, b = np.empty((x.size, 2 * beta.size)), np.empty((x.size, 2 * beta.size))
+    step = max(BASIS_BLOCK // nodes.size, 64)
+    for start in range(0, x.size, step):
+        rows = slice(start, start + step)
+        if spread is None:
+            _point_basis(x[rows], y[rows], nodes, radius, a[rows], b[rows])
+            continue
+        node_a, node_b = _point_basis(x[rows], y[rows], nodes, radius)
+        n_rows = node_a.shape[0] * beta.size
+        np.matmul(node_a.reshape(n_rows, 2 * ARC_NODES), spread, out=a[rows].reshape(n_rows, 2))
+        np.matmul(node_b.reshape(n_rows, 2 * ARC_NODES), spread, out=b[rows].reshape(n_rows, 2))
+    return a, b
+
+
+def _point_basis(x, y, beta, radius, a=None, b=None):
+    """:func:`difference_basis` of point loads for points x, y (P,), into ``a``, ``b``
+    (P, 2K; new arrays if None).
+
+    The products run over (K, P) arrays, contacts first, so that each runs along the
+    points (numpy's broadcasting is slow over an inner axis of a few contacts), and
+    are written into strided views of the (P, 2K) results.
+    """
+    c, s = np.cos(beta)[:, None], np.sin(beta)[:, None]
+    rx, ry = x[None, :] - radius * c, y[None, :] - radius * s  # ρ = x − x_k, (K, P)
+    rx2, ry2 = rx * rx, ry * ry
+    g = np.add(rx2, ry2)
+    np.maximum(g, (1e-9 * radius) ** 2, out=g)
+    np.multiply(g, g, out=g)
+    np.divide(2.0 / np.pi, g, out=g)  # 2/(π|ρ|⁴)
+    g_diff = np.subtract(rx2, ry2, out=rx2)
+    g_diff *= g
+    g_xy = np.multiply(rx, ry, out=ry2)
+    g_xy *= g
+    # −F·ρ for unit f_n (F = −n̂_out) and unit f_t (F = t̂): the minus is in g's sign
+    proj_n = c * rx
+    proj_n += s * ry
+    proj_t = np.multiply(s, rx, out=rx)
+    proj_t -= c * ry
+    if a is None:
+        a, b = np.empty((x.size, 2 * beta.size)), np.empty((x.size, 2 * beta.size))
+    np.multiply(g_diff, proj_n, out=a[:, 0::2].T)
+    np.multiply(g_diff, proj_t, out=a[:, 1::2].T)
+    np.multiply(g_xy, proj_n, out=b[:, 0::2].T)
+    np.multiply(g_xy, proj_t, out=b[:, 1::2].T)
     return a, b
 
 
@@ -182,16 +223,39 @@ def visibility(order, bandwidth=0.0, derivative=True):
         ``derivative`` is False).
     """
     order = np.asarray(order, dtype=float)
+    sin_sq, sin2, cos2 = _double_angle(np.pi * order, derivative, bool(bandwidth))
     if not bandwidth:
-        value = np.sin(np.pi * order) ** 2
-        return value, (np.pi * np.sin(2.0 * np.pi * order) if derivative else None)
+        return sin_sq, (np.pi * sin2 if derivative else None)
     damp = np.exp(-2.0 * (np.pi * bandwidth * order) ** 2)
-    cos2 = np.cos(2.0 * np.pi * order)
     value = 0.5 * (1.0 - cos2 * damp)
     if not derivative:
         return value, None
-    sin2 = np.sin(2.0 * np.pi * order)
     return value, damp * (np.pi * sin2 + 2.0 * (np.pi * bandwidth) ** 2 * order * cos2)
+
+
+def _double_angle(phase, sin2=True, cos2=True):
+    """sin²φ, sin 2φ and cos 2φ of ``phase`` φ (rad) from one tangent t = tan φ.
+
+    sin²φ = t²/(1 + t²), sin 2φ = 2t/(1 + t²), cos 2φ = (1 − t²)/(1 + t²): one
+    transcendental instead of two (``tan`` is also vectorised where ``sin`` is not).
+    t stays finite: no double is an odd multiple of π/2. ``sin2``, ``cos2`` False:
+    None in their place.
+    """
+    t = np.tan(phase)
+    t_sq = t * t
+    cos_sq = 1.0 / (1.0 + t_sq)
+    return (t_sq * cos_sq, (2.0 * t) * cos_sq if sin2 else None,
+            (1.0 - t_sq) * cos_sq if cos2 else None)
+
+
+def stress_difference(a, b):
+    """Δ = sqrt(a² + 4b²) of a = t(σxx − σyy), b = t σxy (N/m): t times the principal
+    stress difference, as ``hypot(a, 2b)`` without its overflow guard (|a|, |b| ≪ 1e150)."""
+    a = np.asarray(a, dtype=float)
+    b2 = 2.0 * np.asarray(b, dtype=float)
+    b2 *= b2
+    b2 += a * a
+    return np.sqrt(b2)
 
 
 def intensity_partials(a, b, fringe_value, polariscope="dark", bandwidth=0.0, leak=0.0,
@@ -210,17 +274,18 @@ def intensity_partials(a, b, fringe_value, polariscope="dark", bandwidth=0.0, le
     """
     check_polariscope(polariscope)
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    delta = np.hypot(a, 2.0 * b)
+    delta = stress_difference(a, b)
     plane = polariscope.startswith("plane")
     if not (plane or bandwidth or leak):  # DESIGN.md §3's circular polariscope, fewest steps
-        phase = (np.pi / fringe_value) * delta
-        value = np.sin(phase) ** 2
+        value, sin2, _ = _double_angle((np.pi / fringe_value) * delta, derivatives, False)
         sign = -1.0 if outside_light(polariscope) else 1.0
+        if sign < 0:
+            value = 1.0 - value
         if not derivatives:
-            return (1.0 - value if sign < 0 else value), None, None
+            return value, None, None
         # ∂I/∂a = ±π sin 2πN · a/(Δ f_σ), ∂I/∂b = ±π sin 2πN · 4b/(Δ f_σ)
-        w = (sign * np.pi / fringe_value) * np.sin(2.0 * phase) / np.maximum(delta, 1e-300)
-        return (1.0 - value if sign < 0 else value), w * a, (4.0 * w) * b
+        w = (sign * np.pi / fringe_value) * sin2 / np.maximum(delta, 1e-300)
+        return value, w * a, (4.0 * w) * b
     value, slope = visibility(delta / fringe_value, bandwidth, derivatives)
     d_a = d_b = None
     if plane or derivatives:

@@ -54,10 +54,14 @@ contacts           every grain row; the       candidate contact rows, both direc
                    fringe image               ``valid`` (bool: a contact, by its lit
                                               share and gap evidence), ``lit_i``,
                                               ``lit_j``, ``g2_i``, ``g2_j``, ``gap_px``
-solve              grains; contact rows with  grain ``solved``, ``flag``; contact
-                   ``valid`` True (the rest   ``f_n``, ``f_t`` (NaN when unknown),
-                   are returned unfitted,     ``solved``, ``flag``, errors
-                   ``solved`` False)
+solve              grains; contact rows with  grain ``solved``, ``flag``, fit
+                   ``valid`` True (the rest   quality and levels, the frame's model
+                   are returned unfitted,     terms (``model_terms``,
+                   ``solved`` False)          ``response_gamma``, ``bandwidth``,
+                                              ``leak``, ``blur_px``,
+                                              ``contact_width_px``); contact
+                                              ``f_n``, ``f_t`` (NaN when unknown),
+                                              ``solved``, ``flag``, errors
 stress             grains with                grain ``sxx … angle`` (NaN when not
                    ``stress_valid``; their    measured) and ``stress_valid``; the
                    valid, solved contacts     frame's Σ over those grains
@@ -79,8 +83,10 @@ Status columns:
 - grain ``solved``: the grain's own fit reproduces its image (forces fitted);
   grain ``flag``: "" or comma-separated reasons — unsolvable (``no_contacts``,
   ``one_contact``, ``edge``, ``saturated``, ``too_few_pixels``), untrusted
-  (``poor_fit``), or solved with a caution (``not_converged``,
-  ``ill_conditioned``).
+  (``poor_fit``; with ``unresolved``: the fitted fringes are finer than the
+  pixels, over 0.5 fringe/px, on most of the disk, where a branch a few fringes
+  off fits about as well as the right one), or solved with a caution
+  (``not_converged``, ``ill_conditioned``).
 - grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain
   is solved (from its own fit or its neighbour's, after reconciliation) and
   the grain is not ``edge``. A grain without valid contacts is a rattler:

@@ -221,12 +221,21 @@ def fit_pure_shear(qx, qy, s, *, k: float, gamma: float, tau: float,
             "bounds": fit["bounds"], "status": fit["status"], "message": fit["message"]}
 
 
-def _intercepts(q: np.ndarray, s: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """a of 1/S = a + b q² per row of ``s`` ((k, n)), least squares in relative residual.
+CUT_FORMS = ("quadratic", "flat")  # 1/S = a + b q² along a cut, or 1/S = a (ξq ≪ 1)
 
-    Minimises Σ w² (a S + b q² S − 1)² (weights ``weight``): the normal equations, one
-    2×2 system per row.
+
+def _intercepts(q: np.ndarray, s: np.ndarray, weight: np.ndarray,
+                form: str = "quadratic") -> np.ndarray:
+    """a of 1/S = a + b q² (or, ``form="flat"``, 1/S = a) per row of ``s`` ((k, n)).
+
+    Quadratic: least squares in relative residual, minimising Σ w² (a S + b q² S − 1)²
+    (weights ``weight``) by the normal equations, one 2×2 system per row. Flat: 1/a is
+    the w²-weighted mean of S, the maximum-likelihood level of Gamma-distributed bin
+    means holding w² grid points each (Whittle), free of the relative residual's
+    1/(1 + 1/modes) bias.
     """
+    if form == "flat":
+        return np.sum(weight ** 2) / (s @ weight ** 2)
     basis = np.stack([np.ones_like(q), q ** 2])  # (2, n)
     ws = weight * s  # (k, n)
     m = np.einsum("kn,in,jn->kij", ws ** 2, basis, basis)
@@ -234,16 +243,24 @@ def _intercepts(q: np.ndarray, s: np.ndarray, weight: np.ndarray) -> np.ndarray:
     return np.linalg.solve(m, rhs[..., None])[..., 0, 0]
 
 
-def small_q_cut_ratio(cut_table: pd.DataFrame, *, q_max: float, resampled=None) -> dict:
+def small_q_cut_ratio(cut_table: pd.DataFrame, *, q_max: float, resampled=None,
+                      form: str = "quadratic") -> dict:
     """Measured small-q limit of S(qy=0)/S(qx=0) from a :func:`~photoforce.correlation.cuts` table.
 
     On each cut, 1/S = a + b q² (the form of both predictions along a cut) is fitted
     to the bins with q <= q_max by least squares in relative residual, weighted by
-    bin count; the ratio is a(qx=0)/a(qy=0). ``resampled``: (k, len(cut_table))
+    bin count; the ratio is a(qx=0)/a(qy=0). ``form="flat"`` drops the b q² term
+    (1/S = a, 1/a the count-weighted mean S of the cut): exact when ξ q_max ≪ 1, and
+    far less noisy on a few bins of a few modes each, where the free slope lets the
+    lowest, noisiest bins set the intercept. ``resampled``: (k, len(cut_table))
     other S columns of the same bins (e.g. bootstrap means over frames); their
-    ratios give ``ratio_err`` (half the 16–84 % range). Returns ``{"ratio", "a_qx0",
-    "a_qy0", "n_bins"[, "ratio_err"]}``.
+    ratios give ``ratio_band`` (their 16th and 84th percentiles: the ratio's spread is
+    skewed when a(qy=0) is noisy) and ``ratio_err`` (half that range). Returns
+    ``{"ratio", "a_qx0", "a_qy0", "n_bins", "form"[, "ratio_err", "ratio_band"]}``.
     """
+    if form not in CUT_FORMS:
+        raise InputError(f"small_q_cut_ratio: form must be one of {', '.join(CUT_FORMS)}, "
+                         f"got {form!r}")
     a, samples = {}, {}
     n_bins = 0
     for name in ("qx=0", "qy=0"):
@@ -254,15 +271,17 @@ def small_q_cut_ratio(cut_table: pd.DataFrame, *, q_max: float, resampled=None) 
                              f"q <= {q_max}, need at least 2")
         w = np.sqrt(cut_table["count"].to_numpy(dtype=float)[rows])
         q = cut_table["q"].to_numpy(dtype=float)[rows]
-        a[name] = float(_intercepts(q, cut_table["s"].to_numpy(dtype=float)[rows][None], w)[0])
+        a[name] = float(_intercepts(q, cut_table["s"].to_numpy(dtype=float)[rows][None], w,
+                                    form)[0])
         if resampled is not None:
-            samples[name] = _intercepts(q, np.asarray(resampled, dtype=float)[:, rows], w)
+            samples[name] = _intercepts(q, np.asarray(resampled, dtype=float)[:, rows], w, form)
         n_bins += int(rows.sum())
     out = {"ratio": a["qx=0"] / a["qy=0"], "a_qx0": a["qx=0"], "a_qy0": a["qy=0"],
-           "n_bins": n_bins}
+           "n_bins": n_bins, "form": form}
     if resampled is not None:
         lo, hi = np.nanpercentile(samples["qx=0"] / samples["qy=0"], [16, 84])
         out["ratio_err"] = float(0.5 * (hi - lo))
+        out["ratio_band"] = (float(lo), float(hi))
     return out
 
 

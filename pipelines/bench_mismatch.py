@@ -15,6 +15,7 @@ over them, grains flagged, seconds per grain (wall clock), and the terms the def
 switched on. Run::
 
     python pipelines/bench_mismatch.py [--grains 40] [--seeds 2] [--out out/bench_mismatch.json]
+                                       [--cases leak,all]  # effects whose name holds one
 """
 
 from __future__ import annotations
@@ -93,10 +94,12 @@ def solve_case(frame, grains, contacts, geometry: str, terms: dict):
                              saturated=frame.fringe == 255)
 
 
-def run(n_grains: int, seeds: int, geometry: str) -> list[dict]:
+def run(n_grains: int, seeds: int, geometry: str, names: list[str]) -> list[dict]:
+    """The table's rows: every way of solving each effect of ``names`` (keys of :data:`CASES`)."""
     cases = scenes(n_grains, seeds)
     rows = []
-    for name, effects in CASES.items():
+    for name in names:
+        effects = CASES[name]
         frames = [render_mismatch(grains, contacts, SCENE, shape, effects, Camera(), seed=seed)
                   for seed, (grains, contacts, shape) in enumerate(cases)]
         for way in WAYS:
@@ -150,8 +153,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--geometry", choices=("true", "detect"), default="true")
     parser.add_argument("--out", default="out/bench_mismatch.json")
+    parser.add_argument("--cases", default="",
+                        help="comma-separated parts of effect names to run (default: all)")
     args = parser.parse_args()
-    rows = run(args.grains, args.seeds, args.geometry)
+    parts = [p.strip() for p in args.cases.split(",") if p.strip()]
+    names = [n for n in CASES if not parts or any(p in n for p in parts)]
+    if not names:
+        parser.error(f"--cases {args.cases!r} names no effect; effects: {', '.join(CASES)}")
+    rows = run(args.grains, args.seeds, args.geometry, names)
     print(f"model mismatch, {args.seeds} frame(s) of {args.grains} disks, r = {RADIUS:g} px, "
           f"geometry {args.geometry}; contacts above 0.1 of the median load")
     print(f"{'effect':26s} {'way':8s} {'contacts':>8s} {'solved':>7s} {'median':>8s} "

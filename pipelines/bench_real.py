@@ -1,6 +1,7 @@
 """Real-photograph benchmark: truth-free quality on every photo in ../shared/data/.
 
     python pipelines/bench_real.py [--data ../shared/data] [--out out/bench_real.json]
+                                   [--sets pegs_step09,pegs2_full]
 
 No contact forces are known on these photos (only the calibration loads), so
 the table gives what real data can check (``photoforce.quality``), per photo:
@@ -115,12 +116,15 @@ def crop_against_full(crop: api.FrameResult, full: api.FrameResult) -> dict:
             "median_force_difference": float(np.median(diff)) if diff else float("nan")}
 
 
-def run(data: Path) -> tuple[pd.DataFrame, dict]:
+def run(data: Path, sets: list[str]) -> tuple[pd.DataFrame, dict]:
+    """The table's rows and the per-set numbers over the photos of ``sets`` (names of
+    :data:`SETS`)."""
     expected_path = SCENES / "expected.csv"
     expected = (dict(pd.read_csv(expected_path)[["photo", "inside"]].itertuples(index=False))
                 if expected_path.exists() and "inside" in pd.read_csv(expected_path) else {})
     rows, results, extra = [], {}, {}
-    for set_name, (entries, scene_file) in SETS.items():
+    for set_name in sets:
+        entries, scene_file = SETS[set_name]
         scene_path = SCENES / scene_file
         if not scene_path.exists():
             extra[set_name] = f"skipped: no scene file {scene_path.name}"
@@ -134,6 +138,8 @@ def run(data: Path) -> tuple[pd.DataFrame, dict]:
                 continue
             rows.append(row)
             results.setdefault(set_name, []).append(result)
+            print("  done", ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                      for k, v in row.items()), flush=True)
         if set_name == "lab_calibration":
             loads = read_loads(data / entries[0] / "loads.csv")
             try:
@@ -154,8 +160,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "data")
     parser.add_argument("--out", type=Path, default=Path("out/bench_real.json"))
+    parser.add_argument("--sets", default=",".join(SETS),
+                        help="comma-separated sets to run (default: all)")
     args = parser.parse_args()
-    table, extra = run(args.data)
+    sets = [s for s in args.sets.split(",") if s]
+    unknown = [s for s in sets if s not in SETS]
+    if unknown:
+        parser.error(f"unknown set(s) {', '.join(unknown)}; known: {', '.join(SETS)}")
+    table, extra = run(args.data, sets)
     columns = ["set", "photo", "grains", "expected", "solvable", "solved_share",
                "residual_over_noise", "two_sided_median", "imbalance_median", "negative_gain",
                "seconds_per_grain"]

@@ -1,6 +1,6 @@
 """Robustness sweep: force error, recall and flags at the edges of the operating range.
 
-    python pipelines/bench_robust.py [--grains 60] [--out out/bench_robust.json]
+    python pipelines/bench_robust.py [--grains 60] [--axis noise] [--out out/bench_robust.json]
 
 Walled jammed packings rendered by the independent renderer
 (``photoforce.mismatch``, 5×5 sub-pixel sampling, no other departure) and reduced
@@ -8,7 +8,8 @@ from the image (:func:`photoforce.reduce_frame`: detection, contacts, forces),
 sweeping one axis at a time from a middle case (r = 30 px, 1.5 fringes mean,
 μ = 0.5, read noise 0.002):
 
-- read noise σ of full scale: 0 … 0.12;
+- read noise σ of full scale: 0 … 0.12, in the fringe and the particle image alike
+  (the renderer's particle image is noise-free: the same read noise is added to it);
 - mean fringe order: 0.5 … 20, frictionless and μ = 0.5;
 - small-disk radius: 12 … 80 px.
 
@@ -47,6 +48,14 @@ AXES = {
 WRONG = 0.05  # a solved force off by more than this is a wrong force
 
 
+def noisy_particle(particle: np.ndarray, noise: float, seed: int) -> np.ndarray:
+    """The renderer's (noise-free) 8-bit particle image with the camera's read noise σ
+    (fraction of full scale) added and digitised again: one camera takes both images."""
+    rng = np.random.default_rng(seed + 1)
+    light = particle / 255.0 + rng.normal(0.0, noise, particle.shape)
+    return np.rint(np.clip(light, 0.0, 1.0) * 255).astype(np.uint8)
+
+
 def case(n_grains: int, noise: float, fringes: float, friction: float, radius: float,
          seed: int) -> dict:
     """Render and reduce one frame; its row of the table."""
@@ -60,10 +69,11 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
                   size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)))
     frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
                             Effects(), camera, seed=seed, walls_px=info["walls_px"])
+    particle = noisy_particle(frame.particle, noise, seed)
     row = {"noise": noise, "fringes": fringes, "friction": friction, "radius": radius}
     start = time.perf_counter()
     try:
-        result = reduce_frame(frame_from_arrays("sweep", frame.fringe, frame.particle), scene)
+        result = reduce_frame(frame_from_arrays("sweep", frame.fringe, particle), scene)
     except InputError as exc:
         return {**row, "error": str(exc), "recall": 0.0}
     row["seconds"] = time.perf_counter() - start
@@ -85,11 +95,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grains", type=int, default=60)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--axis", choices=tuple(AXES), action="append",
+                        help="sweep only this axis (repeatable; default: all)")
     parser.add_argument("--out", type=Path, default=Path("out/bench_robust.json"))
     args = parser.parse_args()
     rows = []
-    for axis, values in AXES.items():
-        for value in values:
+    for axis in args.axis or AXES:
+        for value in AXES[axis]:
             frictions = (0.0, 0.5) if axis == "fringes" else (MIDDLE["friction"],)
             for friction in frictions:
                 params = {**MIDDLE, axis: value, "friction": friction}

@@ -18,8 +18,8 @@ each grain's best of 3 runs). Run::
 
     python pipelines/bench_solve.py --out out/bench_solve.json [--save-frames out/bench_frames]
 
-``--save-frames`` writes each frame (image, grains, truth contacts) as .npz for
-``pipelines/bench_pepe.py``.
+``--save-frames`` writes each frame (image, grains, truth contacts) as .npz, to
+inspect or to feed another tool.
 
 ``--pegs IMAGE`` instead runs the real photograph (red: disks, green: dark-field
 fringes) from detection to forces and writes ``docs/pegs_force_overlay.png``

@@ -126,3 +126,27 @@ def test_bad_solve_keys_name_the_file_and_key(tmp_path, line, message):
     with pytest.raises(ConfigError, match=message) as err:
         load_scene(path)
     assert "\n" not in str(err.value)
+
+
+def test_every_solver_setting_is_a_scene_key_with_its_default_documented():
+    """Each field of SolveOptions (but the start's fringe range, a pair, and radius_range,
+    which is ``radius_fit_px``) is a [solve] key, shown in the config module's example
+    with the balanced preset's default value."""
+    import dataclasses
+    import re
+    import tomllib
+
+    from photoforce import config, solve
+
+    example = config.__doc__.split("[solve]", 1)[1].split("\n\n", 1)[0]
+    shown = tomllib.loads("\n".join(re.sub(r"#.*", "", line).strip()
+                                    for line in example.splitlines()))
+    defaults = solve.solve_options("balanced")
+    for f in dataclasses.fields(solve.SolveOptions):
+        if f.name in ("start_fringes", "radius_range"):
+            continue
+        assert f.name in config.SOLVE_NUMBERS or f.name in config.SOLVE_TERMS or (
+            f.name == "gamma"), f.name
+        assert f.name in shown, f"{f.name} is not in the config module's example"
+        if f.name != "gamma":  # the example shows a known γ; the default is None (fitted)
+            assert shown[f.name] == getattr(defaults, f.name), f.name

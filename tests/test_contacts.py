@@ -1,6 +1,5 @@
 """Contacts: geometry candidates validated by G², against the true contacts of a packing."""
 
-import shutil
 
 import cv2
 import numpy as np
@@ -15,8 +14,6 @@ from photoforce.mismatch import Effects, render_mismatch
 from photoforce.photoelastic import force_from_fringes, fringe_number
 from photoforce.synth import render_frame
 from photoforce.tables import WALL, check_contacts
-
-DOCS = __import__("pathlib").Path(__file__).resolve().parents[1] / "docs"
 
 
 def contact_keys(table, id_map=None):
@@ -152,6 +149,4 @@ def test_real_photo_contacts_overlay(shared_data, artifacts):
     rgb = cv2.imread(str(shared_data / "pegs_step09-0001.jpg"))[..., ::-1]
     out = artifacts / "pegs_contacts_overlay.png"
     cv2.imwrite(str(out), draw_overlay(rgb, grains, found, walls))
-    DOCS.mkdir(exist_ok=True)
-    shutil.copyfile(out, DOCS / "pegs_contacts_overlay.png")
     assert out.stat().st_size > 10_000

@@ -141,3 +141,71 @@ def test_real_photo_29_disks_and_walls(shared_data):
     # right a dim bar begins at ≈ 810, a soft rim's half-level edge ≈ 4.5 px from it)
     assert 50 < walls["left"] < 66 and 798 < walls["right"] < 812 and 100 < walls["top"] < 118
     assert (found.rim_residual_px < 2.0).all()
+
+
+@functools.cache
+def mismatch_scene(radius, n=120, seed=2):
+    """A walled packing drawn by the independent renderer (walls known), r_small = radius."""
+    from photoforce.mismatch import Effects, render_mismatch
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, blur_px=0.7, walls=True,
+                  size_classes=(SizeClass("small", radius), SizeClass("large", 1.4 * radius)))
+    packing = jammed_packing(n, 1e-3, walls=True, seed=seed)
+    grains, contacts, info = packing_to_scene(packing, radius_px_small=radius,
+                                              meters_per_pixel=1e-4, fringe_value=200.0)
+    frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                            Effects(), Camera(blur_px=0.7), seed=seed,
+                            walls_px=info["walls_px"])
+    return scene, frame
+
+
+@pytest.mark.parametrize("noise", [0.04, 0.08, 0.12])
+def test_recall_holds_under_read_noise_in_the_particle_image(noise):
+    # the edge threshold was 5 σ of the raw pixels against a smoothed gradient whose noise
+    # is 0.14 σ: no disk at all was found at σ ≥ 0.04 of full scale
+    from photoforce.detect import detect_frame
+    scene, frame = mismatch_scene(30.0)
+    rng = np.random.default_rng(3)
+    light = frame.particle / 255.0 + rng.normal(0.0, noise, frame.particle.shape)
+    particle = np.rint(np.clip(light, 0, 1) * 255).astype(np.uint8)
+    found, _ = detect_frame(particle, scene)
+    hit, k = match(found, frame.grains)
+    assert len(set(k[hit])) >= 0.98 * len(frame.grains)
+    assert hit.mean() >= 0.98
+
+
+@pytest.mark.parametrize("radius", [12.0, 30.0])
+def test_wall_faces_sub_pixel_on_known_walls(radius):
+    # at r = 12 px a wall corner read as a disk hid two walls, and the faces came out
+    # 0.1-0.35 px into the wall (the disks pressed against it pulled the step inward)
+    from photoforce.detect import detect_frame
+    scene, frame = mismatch_scene(radius)
+    found, walls = detect_frame(frame.particle, scene)
+    assert set(walls) == set(frame.walls_px)
+    for name, pos in frame.walls_px.items():
+        assert walls[name] == pytest.approx(pos, abs=0.15), name
+    hit, k = match(found, frame.grains)
+    assert hit.all() and len(set(k)) == len(frame.grains) == len(found)
+    # every loaded wall contact is found valid against those faces
+    from photoforce.contacts import find_contacts
+    from photoforce.photoelastic import fringe_number
+    from photoforce.tables import WALL
+    contacts = find_contacts(found, frame.fringe, scene, walls=walls)
+    to_found = dict(zip(frame.grains.id.to_numpy()[k], found.id, strict=True))
+    t = frame.contacts
+    radius = frame.grains.set_index("id").r.loc[t.i].to_numpy()
+    strong = t[(t.j == WALL) & (fringe_number(t.f_n, 2 * radius, scene.fringe_value) > 0.1)]
+    valid = contacts[contacts.valid & (contacts.j == WALL)]
+    assert len(strong) > 20
+    assert {(to_found[i], w) for i, w in strong[["i", "wall"]].itertuples(index=False)} <= set(
+        zip(valid.i, valid.wall, strict=True))
+
+
+def test_frame_without_disks_is_a_one_line_error_naming_the_file():
+    from photoforce.detect import detect_frame
+    from photoforce.errors import InputError
+    scene, _ = mismatch_scene(30.0)
+    noise = np.random.default_rng(0).integers(0, 40, (300, 400)).astype(np.uint8)
+    with pytest.raises(InputError) as err:
+        detect_frame(noise, scene, source="frames/empty_0001.png")
+    message = str(err.value)
+    assert "\n" not in message and message.startswith("frames/empty_0001.png: no disks")

@@ -8,37 +8,26 @@ import os
 import shutil
 import sys
 
+import cv2
 import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from small_scene import SCENE, small_walled_frames
 
 from photoforce import io, outdir
-from photoforce.camera import Camera
-from photoforce.config import ConfigError, Scene, SizeClass, dumps_toml, load_scene
+from photoforce.config import ConfigError, dumps_toml, load_scene
 from photoforce.errors import InputError, OutputError
-from photoforce.packing import jammed_packing, packing_to_scene
 from photoforce.pipeline import read_run, run_folder
 from photoforce.store import read_store, write_store
-from photoforce.synth import render_frame, write_frame
-
-SCENE = Scene(
-    meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, walls=True, blur_px=0.7,
-    size_classes=(SizeClass("small", 24.0), SizeClass("large", 28.8)), expected_grains=30,
-)
+from photoforce.synth import write_frame
 
 
 @pytest.fixture(scope="module")
 def one_frame(tmp_path_factory):
     """A folder with one good frame ``f_1.png`` and its scene.toml."""
     folder = tmp_path_factory.mktemp("one")
-    packing = jammed_packing(30, 1e-3, size_ratio=1.2, large_fraction=0.2, friction=0.5,
-                             walls=True, seed=5)
-    grains, contacts, info = packing_to_scene(
-        packing, radius_px_small=24.0, meters_per_pixel=SCENE.meters_per_pixel,
-        fringe_value=SCENE.fringe_value, mean_fringes=1.5)
-    frame = render_frame(grains, contacts, SCENE, (info["height_px"], info["width_px"]),
-                         Camera(), seed=1, walls_px=info["walls_px"])
+    (frame,) = small_walled_frames((1,))
     write_frame(frame, folder, "f_1", SCENE)
     (folder / "scene.toml").write_text(SCENE.to_toml())
     return folder
@@ -142,6 +131,17 @@ def test_a_non_utf8_file_name_is_processed_and_written(one_frame, tmp_path):
     assert (out / "tables" / f"{name}_grains.csv").exists()
 
 
+def test_a_frame_without_disks_is_a_frame_error_naming_the_file(one_frame, tmp_path):
+    folder = _copy(one_frame, tmp_path, ("f_1.png", "f_1.png"))
+    blank = np.zeros_like(cv2.imread(str(folder / "f_1.png")))
+    cv2.imwrite(str(folder / "f_2.png"), blank)
+    summary = run_folder(folder, tmp_path / "out", SCENE).set_index("frame")
+    assert summary.loc["f_1", "status"] == "ok"
+    message = summary.loc["f_2", "message"]
+    assert summary.loc["f_2", "status"] == "error"
+    assert "f_2.png" in message and "no disks" in message and "\n" not in message
+
+
 def test_complete_images_with_trailing_bytes_are_read(one_frame, tmp_path):
     data = (one_frame / "f_1.png").read_bytes()
     (tmp_path / "a.png").write_bytes(data + b"camera trailer " * 10)
@@ -186,6 +186,31 @@ def test_a_second_run_on_one_out_is_refused_while_the_first_holds_it(one_frame, 
     with outdir.RunLock(out), pytest.raises(OutputError, match="another photoforce run"):
         run_folder(one_frame, out, SCENE)
     assert not (out / "summary.csv").exists()
+
+
+def _idle_worker(started, release) -> None:
+    """A forked pool worker that stays alive, idle, until released."""
+    started.set()
+    release.wait(60)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="fork start method only")
+def test_a_worker_forked_during_a_run_does_not_keep_the_folder_locked(tmp_path):
+    import multiprocessing
+
+    out = tmp_path / "out"
+    ctx = multiprocessing.get_context("fork")
+    started, release = ctx.Event(), ctx.Event()
+    with outdir.RunLock(out):
+        worker = ctx.Process(target=_idle_worker, args=(started, release))
+        worker.start()
+        assert started.wait(30)
+    try:
+        with outdir.RunLock(out):  # the run ended: the folder is free though the worker lives
+            assert worker.is_alive()
+    finally:
+        release.set()
+        worker.join(10)
 
 
 def test_a_full_disk_is_a_frame_error_naming_the_file_and_leaves_no_part(one_frame, tmp_path,

@@ -86,3 +86,26 @@ def test_empty_or_missing_folder(tmp_path):
     assert str(tmp_path) in str(err.value)
     with pytest.raises(FrameError, match="not found"):
         list_frames(tmp_path / "nope", RGB)
+
+
+def test_mid_file_corrupt_jpeg_is_refused_clean_and_trailing_bytes_read(tmp_path):
+    # garbled bytes in the middle of the scan: libjpeg warns and decodes on (a frame
+    # with 40 of 120 disks was accepted); the reader refuses it, naming the file
+    from pathlib import Path
+    sample = Path(__file__).resolve().parents[1] / "sample_data" / "biax_0001.png"
+    image = cv2.imread(str(sample), cv2.IMREAD_UNCHANGED)
+    data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    (tmp_path / "clean.jpg").write_bytes(data)
+    (tmp_path / "trailer.jpg").write_bytes(data + b"\0" * 64 + b"camera trailer")
+    garbled = bytearray(data)
+    garbled[len(data) // 2: len(data) // 2 + 64] = np.random.default_rng(1).integers(
+        0, 256, 64, dtype=np.uint8).tobytes()
+    (tmp_path / "garbled.jpg").write_bytes(bytes(garbled))
+    refs = {r.name: r for r in list_frames(tmp_path, RGB)}
+    clean = read_frame(refs["clean"], RGB)
+    assert clean.shape == image.shape[:2]
+    assert np.array_equal(read_frame(refs["trailer"], RGB).fringe, clean.fringe)
+    with pytest.raises(FrameError) as err:
+        read_frame(refs["garbled"], RGB)
+    message = str(err.value)
+    assert "\n" not in message and "garbled.jpg" in message and "corrupt JPEG" in message

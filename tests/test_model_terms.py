@@ -161,6 +161,35 @@ def test_grain_model_jacobian_of_every_term(polariscope, photometry):
         np.testing.assert_allclose(jac[:, col], fd, atol=1e-5 * np.abs(jac[:, col]).max())
 
 
+def test_light_many_takes_forces_alone_with_the_residual_term_on():
+    """light_many of force vectors θ (the scale scan's, ``restarts`` > 1) on a model with
+    the residual-birefringence columns: the light of q = (θ, 0), column by column."""
+    rng = np.random.default_rng(5)
+    beta = np.array([0.2, 1.8, 3.4, 4.9])
+    shape, cx, cy = (78, 78), 38.3, 37.8
+    sample = sample_mask(shape, cx, cy, 30, beta, solve.solve_options(SCENE))
+    model = solve.GrainModel(shape, cx, cy, 30, beta, sample, scene=SCENE, oversample=2,
+                             frictionless=False, photometry=Photometry(residual=True))
+    f_1 = pe.force_from_fringes(1.0, 60 * MPP, FS)
+    thetas = pe.pack_forces(rng.uniform(1, 3, 4) * f_1, 0.1 * f_1)[:, None] * [0.8, 1.0, 1.2]
+    many = model.light_many(thetas)
+    for col in range(thetas.shape[1]):
+        q = np.concatenate((thetas[:, col], np.zeros(model.n_basis - model.n_forces)))
+        np.testing.assert_allclose(many[:, col], model.light(q, jac=False)[0], atol=1e-12)
+    with pytest.raises(ValueError, match="length"):
+        model.light_many(np.zeros((model.n_basis + 1, 1)))
+
+
+def test_the_scale_scan_runs_with_the_residual_term_on(packed):
+    """restarts > 1 (the scale scan) with the residual term on: the frame solves (the
+    accurate race once stopped here on a shape mismatch)."""
+    grains, contacts, shape = packed
+    frame = synth.render_frame(grains, contacts, SCENE, shape, camera=Camera(), seed=1)
+    scene = SCENE.replace(solve_settings={"residual": "on", "restarts": 3})
+    out, error, share = solve_rendered(frame, contacts, scene)
+    assert share > 0.9 and error < 0.02
+
+
 def test_a_frame_whose_fits_cannot_reach_their_limit_fails_fast(packed, monkeypatch):
     """An unreachable poor-fit limit: every fit fails, and the frame costs at most twice
     the model evaluations of the same frame solved (the rescue stops once a calibration
@@ -213,3 +242,27 @@ def test_kept_model_patches_are_in_the_grain_table():
     fitted = np.isfinite(patch)
     assert fitted.sum() > 1000
     np.testing.assert_allclose(patch[fitted], observed[fitted], atol=1e-3)
+
+
+def test_a_linear_camera_frame_whose_calibration_grains_start_on_wrong_branches_stays_linear():
+    """The frame of ``pipelines/bench_frame.py --sizes 100`` (walled, μ = 0.5, 8-bit linear
+    camera): half its calibration grains first land on wrong fringe branches, and comparing
+    responses on the median grain took the sRGB response and lost 80 % of the forces."""
+    from photoforce.api import reduce_frame
+    from photoforce.io import frame_from_arrays
+
+    p = packing.jammed_packing(100, 1e-3, size_ratio=1.4, friction=0.5, walls=True, seed=11)
+    radius = float(2240 / np.sqrt(1228) * np.sqrt(100) / p.box[0] / 2)
+    scene = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=0.5, walls=True,
+                  blur_px=0.7, size_classes=(SizeClass("small", radius),
+                                             SizeClass("large", 1.4 * radius)))
+    grains, contacts, info = packing.packing_to_scene(
+        p, radius_px_small=radius, meters_per_pixel=MPP, fringe_value=FS, mean_fringes=1.5)
+    frame = synth.render_frame(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                               Camera(), seed=1, walls_px=info["walls_px"])
+    result = reduce_frame(frame_from_arrays("f", frame.fringe, frame.particle), scene)
+    assert result.grains.attrs["photometry"]["gamma"] == 1.0
+    errors = truth.compare_forces(result.grains, result.contacts, frame.grains, frame.contacts)
+    loaded = errors[errors["load"] > 0.1]
+    assert loaded["solved"].mean() > 0.95
+    assert loaded["error"].median() < 0.01

@@ -161,6 +161,40 @@ def test_sheared_frictional_biax_builds_shear_stress_without_unjamming():
     assert 0.2 < p.tau / p.gamma < 0.6 and p.stress[1, 1] > p.stress[0, 0]
 
 
+def test_frictional_pure_shear_at_fixed_pressure_reaches_the_papers_stress_ratio():
+    # the paper's sheared states: μ = 0.5, τ/γ ≈ 0.3 (Figs. 2–3); quasi-static steps of 1e-4
+    p = frictional(n=64, walls=False, seed=3)
+    assert p.tau / p.gamma < 0.1  # starts nearly isotropic
+    s = pk.shear_to_stress_ratio(p, 0.3, pressure=1e-3)
+    # stops at the first step past 0.3: one step adds ≲ 0.05 near there
+    assert 0.3 <= s.tau / s.gamma < 0.35
+    steps = round(np.log1p(s.strain) / np.log1p(pk.protocols.SHEAR_STEP))
+    assert 1 <= steps <= 20 and s.strain == pytest.approx((1 + 1e-4) ** steps - 1)
+    # the box: aspect ratio imposed, area free, Γ/A held (fixed-pressure barostat)
+    assert s.box[0] / s.box[1] == pytest.approx((1 + s.strain) ** 2 * p.box[0] / p.box[1])
+    assert s.pressure == pytest.approx(1e-3, rel=1e-3)
+    assert s.box[0] * s.box[1] != pytest.approx(p.box[0] * p.box[1], rel=1e-6)
+    # compressing y loads y: the major axis is y, the shear stress along the principal axes
+    assert s.stress[1, 1] - s.stress[0, 0] > 0.9 * s.tau
+    assert max(balance(s)) < 1e-6
+    c = s.contacts
+    assert (np.abs(c["f_t"]) <= 0.5 * c["f_n"] * (1 + 1e-9)).all()
+
+
+def test_frictionless_pure_shear_at_fixed_pressure_holds_the_pressure_not_the_area():
+    p = frictionless()
+    s = pk.shear_packing(p, 2e-3, steps=4, pressure=1e-3)
+    assert s.pressure == pytest.approx(1e-3, rel=1e-3)
+    assert s.box[0] / s.box[1] == pytest.approx((1 + 2e-3) ** 2 * p.box[0] / p.box[1])
+    assert balance(s)[0] < 1e-8
+    assert s.stress[1, 1] > s.stress[0, 0] and 0 < s.tau / s.gamma < 0.15
+
+
+def test_frictionless_packing_yields_below_the_stress_ratio_and_says_so():
+    with pytest.raises(pk.PackingError, match=r"τ/γ reached only 0\.0\d+ < 0\.3 by strain"):
+        pk.shear_to_stress_ratio(frictionless(), 0.3, step=2e-4, max_strain=1e-3)
+
+
 def test_same_seed_same_packing():
     a, b = pk.jammed_packing(32, 1e-3, seed=5), pk.jammed_packing(32, 1e-3, seed=5)
     pd.testing.assert_frame_equal(a.grains, b.grains)
@@ -203,6 +237,10 @@ def test_packing_to_scene_scales_units_and_fringes():
     (lambda: pk.jammed_packing(64, 1e-3, stepsize=1), "unknown minimiser option 'stepsize'"),
     (lambda: pk.jammed_packing(64, 1e-3, compression_friction=-1), "compression_friction"),
     (lambda: pk.shear_packing(frictionless(), 0.5), "strain must be"),
+    (lambda: pk.shear_packing(frictionless(), 1e-4, pressure=-1e-3), "pressure must be"),
+    (lambda: pk.shear_to_stress_ratio(frictionless(), 1.5), "ratio must be a number in"),
+    (lambda: pk.shear_to_stress_ratio(frictionless(), 0.3, step=0.0), "step must be"),
+    (lambda: pk.shear_to_stress_ratio(frictionless(), 0.3, max_strain=0), "max_strain must"),
 ])
 def test_bad_input_is_a_one_line_value_error(call, message):
     with pytest.raises(ValueError, match=message) as info:

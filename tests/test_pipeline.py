@@ -4,35 +4,19 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial import cKDTree
+from small_scene import SCENE, small_walled_frames
 
-from photoforce.camera import Camera
-from photoforce.config import Scene, SizeClass
-from photoforce.packing import jammed_packing, packing_to_scene
 from photoforce.pipeline import frame_stages, run_folder
 from photoforce.store import read_store
-from photoforce.synth import render_frame, write_frame
-
-SCENE = Scene(
-    meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, walls=True, blur_px=0.7,
-    size_classes=(SizeClass("small", 24.0), SizeClass("large", 28.8)), expected_grains=30,
-)
+from photoforce.synth import write_frame
 
 
 @pytest.fixture(scope="module")
 def biax(tmp_path_factory):
     """Two good frames and one truncated file; returns (folder, truth tables per frame)."""
     folder = tmp_path_factory.mktemp("biax")
-    packing = jammed_packing(30, 1e-3, size_ratio=1.2, large_fraction=0.2, friction=0.5,
-                             walls=True, seed=5)
-    grains, contacts, info = packing_to_scene(
-        packing, radius_px_small=24.0, meters_per_pixel=SCENE.meters_per_pixel,
-        fringe_value=SCENE.fringe_value, mean_fringes=1.5,
-    )
-    shape = (info["height_px"], info["width_px"])
     truth = {}
-    for k in (1, 2):
-        frame = render_frame(grains, contacts, SCENE, shape, Camera(), seed=k,
-                             walls_px=info["walls_px"])
+    for k, frame in zip((1, 2), small_walled_frames((1, 2)), strict=True):
         write_frame(frame, folder, f"run_{k}", SCENE)
         truth[f"run_{k}"] = (frame.grains, frame.contacts)
     (folder / "run_3.png").write_bytes((folder / "run_1.png").read_bytes()[:5000])

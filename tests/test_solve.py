@@ -197,6 +197,9 @@ def test_saturated_pixels_are_left_out_or_the_grain_flagged():
     burnt = np.clip(4.0 * image + 0.5, 0, 1)
     fit = solve.solve_grain(burnt, cx, cy, 30, beta, scene, gain=4.0, background=0.5)
     assert fit.flag == "saturated" and np.all(np.isnan(fit.f_n))
+    # ... also where its contacts were not found (a clipped disk shows no lit contacts)
+    blind = solve.solve_grain(burnt, cx, cy, 30, np.array([]), scene, gain=4.0, background=0.5)
+    assert blind.flag == "saturated"
 
 
 def test_nearly_coincident_contacts_are_flagged_or_accurate():

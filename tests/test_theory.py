@@ -133,3 +133,24 @@ def test_cut_ratio_band_from_resampled_cuts():
     ratio = th.small_q_cut_ratio(cut, q_max=1.0, resampled=noisy)
     assert ratio["ratio"] == pytest.approx(th.cut_ratio(GAMMA, TAU), rel=0.02)
     assert 0.01 < ratio["ratio_err"] / ratio["ratio"] < 0.2
+    lo, hi = ratio["ratio_band"]
+    assert lo < ratio["ratio"] < hi and 0.5 * (hi - lo) == pytest.approx(ratio["ratio_err"])
+
+
+def test_flat_cut_ratio_is_exact_for_flat_cuts_and_biased_by_a_slope():
+    q = 2 * np.pi * co.mode_numbers(32) / 32.0
+    qx, qy = np.meshgrid(q, q, indexing="ij")
+    expected = th.cut_ratio(GAMMA, TAU)
+    for xi, rel in ((0.0, 1e-9), (0.5, None)):
+        s = th.s_pure_shear(qx, qy, k=1.0, gamma=GAMMA, tau=TAU, xi=xi)
+        sf = co.StructureFactor(qx=q, qy=q, s=s, n_grains=1024, n_frames=1, gamma=GAMMA,
+                                diameter=1.0)
+        flat = th.small_q_cut_ratio(co.cuts(sf), q_max=1.0, form="flat")
+        quadratic = th.small_q_cut_ratio(co.cuts(sf), q_max=1.0)
+        assert flat["form"] == "flat" and quadratic["ratio"] == pytest.approx(expected, rel=1e-9)
+        if rel:
+            assert flat["ratio"] == pytest.approx(expected, rel=rel)
+        else:  # a slope ξ²q² on both cuts pulls the flat levels towards each other
+            assert 1 < flat["ratio"] < 0.99 * expected
+    with pytest.raises(ValueError, match="form must be one of quadratic, flat"):
+        th.small_q_cut_ratio(co.cuts(sf), q_max=1.0, form="linear")

@@ -4,8 +4,9 @@
 scene's radii, its ``[detect]`` thresholds and the image's own statistics:
 
 1. **Votes** (a gradient Hough transform): each edge pixel (gradient above a
-   threshold set by the image's disk/gap contrast and noise) votes for a centre
-   one class radius along its gradient (towards the brighter side), on a grid a
+   threshold set by the image's disk/gap contrast and by the noise of the smoothed
+   gradient: the measured pixel noise through the smoothing and Sobel filters) votes
+   for a centre one class radius along its gradient (towards the brighter side), on a grid a
    tenth of the smallest radius coarse; peaks of the vote map that collect at least
    ``min_votes`` of a full rim are candidates.
 2. **Rim fit** (:mod:`photoforce.detect.rims`): half-level crossings along rays, a
@@ -190,12 +191,11 @@ def _fit_disks(image, scene: Scene):
     background, disk, noise = image_levels(image)
     gx, gy = _gradients(image)
     # an edge: at least edge_contrast of the disk/background step per px, and edge_sigma
-    # times the noise: of the pixels per px of smoothing (a particle image's rims are
-    # crisp: a sparing bound), or in the single layout, where fringes dim the rims, of the
-    # smoothed gradient itself (the pixel noise through the filter)
-    gain = GRADIENT_GAIN if scene.layout == "single" else 1.0 / SMOOTH_PX
+    # times the noise of the smoothed gradient the votes are cast on (the pixel noise
+    # through the filter, GRADIENT_GAIN), so that the threshold scales with the noise the
+    # votes see and recall degrades smoothly with it
     edge_threshold = max(opts.edge_contrast * max(disk - background, 1e-6),
-                         opts.edge_sigma * noise * gain)
+                         opts.edge_sigma * noise * GRADIENT_GAIN)
     cand, inverted = _candidates(gx, gy, radii, edge_threshold, opts.min_votes,
                                scene.layout == "single")
     if inverted:

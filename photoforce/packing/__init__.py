@@ -23,8 +23,9 @@ Modules:
   minimiser options and the conversion to tables;
 - :mod:`~photoforce.packing.minimise`: FIRE at a target pressure or a fixed box, Newton
   polish on the exact Hessian;
-- :mod:`~photoforce.packing.protocols`: the paper's protocols, :func:`jammed_packing`
-  and :func:`shear_packing`;
+- :mod:`~photoforce.packing.protocols`: the paper's protocols, :func:`jammed_packing`,
+  :func:`shear_packing` (constant area or fixed pressure) and
+  :func:`shear_to_stress_ratio` (quasi-static shear to a target τ/γ);
 - :mod:`~photoforce.packing.scene`: :func:`packing_to_scene`, to metres, pixels, N;
 - :mod:`~photoforce.packing.config`: :func:`run_simulation_config`, the TOML runner of
   ``photoforce simulate``.
@@ -42,7 +43,7 @@ z counts only non-rattlers.
 """
 
 from photoforce.packing.config import run_simulation_config
-from photoforce.packing.protocols import jammed_packing, shear_packing
+from photoforce.packing.protocols import jammed_packing, shear_packing, shear_to_stress_ratio
 from photoforce.packing.result import Packing, PackingError
 from photoforce.packing.scene import packing_to_scene
 
@@ -53,4 +54,5 @@ __all__ = [
     "packing_to_scene",
     "run_simulation_config",
     "shear_packing",
+    "shear_to_stress_ratio",
 ]

@@ -40,16 +40,18 @@ PRESSURE_SLACK = 3  # Newton at fixed box moves Γ/A: accept 3× the FIRE pressu
 
 
 def fire(sim: Simulation, target: float | None, tolerance: float,
-         pressure_tolerance: float | None = None) -> float:
+         pressure_tolerance: float | None = None, *, keep_shape: bool = False) -> float:
     """FIRE until max|F|/⟨f⟩ < tolerance (and Σ = (target·A/2)·𝟙).
 
     With ``target`` (Γ/A), ln Lx and ln Ly are degrees of freedom of inertia N with
     generalised forces Σxx − PA and Σyy − PA, P = target/2 (carried in FIRE's velocity
     and force vectors scaled by 1/√N, so that they weigh like a grain's): FIRE minimises
-    the enthalpy U + PA and ends at an isotropic stress Σxx = Σyy, Γ/A = target. Without
-    it the box is fixed, and a packing whose ⟨f_n⟩ falls below :data:`UNJAM_FRACTION` of
-    its start is an error. One loop (~50 lines): FIRE's state (v, α, dt, the count of
-    downhill steps) is shared by every line of it.
+    the enthalpy U + PA and ends at an isotropic stress Σxx = Σyy, Γ/A = target. With
+    ``keep_shape`` both get the mean force (Σxx + Σyy)/2 − PA: the box scales as a whole
+    at a fixed Lx/Ly and ends at Γ/A = target with Σxx ≠ Σyy allowed (pure shear at fixed
+    pressure). Without ``target`` the box is fixed, and a packing whose ⟨f_n⟩ falls
+    below :data:`UNJAM_FRACTION` of its start is an error. One loop (~50 lines): FIRE's
+    state (v, α, dt, the count of downhill steps) is shared by every line of it.
 
     Parameters
     ----------
@@ -60,7 +62,10 @@ def fire(sim: Simulation, target: float | None, tolerance: float,
     tolerance : float
         Max net force (and torque/r) over ⟨f_n⟩ to stop at.
     pressure_tolerance : float, optional
-        Largest relative error of Σxx and Σyy against PA; default the options'.
+        Largest relative error of Σxx and Σyy (with ``keep_shape``: of their mean)
+        against PA; default the options'.
+    keep_shape : bool
+        With ``target``: scale Lx and Ly together (fixed aspect ratio).
 
     Returns
     -------
@@ -83,7 +88,11 @@ def fire(sim: Simulation, target: float | None, tolerance: float,
     start_f = mean_f
     for step in range(o.max_steps):
         area = sim.box[0] * sim.box[1]
-        fe = (diag - 0.5 * target * area) / mass if target is not None else zero
+        if target is None:
+            fe = zero
+        else:
+            fe = ((np.full(2, diag.mean()) if keep_shape else diag)
+                  - 0.5 * target * area) / mass
         tq = torque / sim.rad if torque is not None else None
         if step % FIRE_CHECK_EVERY == 0:
             if target is None and not mean_f > UNJAM_FRACTION * start_f:
@@ -198,7 +207,7 @@ def newton(sim: Simulation, tolerance: float, max_iter: int = NEWTON_MAX_ITER) -
     return res
 
 
-def relax(sim: Simulation, target=None) -> float:
+def relax(sim: Simulation, target=None, *, keep_shape: bool = False) -> float:
     """Relax to mechanical stability (at Γ/A = ``target`` when given).
 
     Frictional: one FIRE run to ``friction_tolerance``. Frictionless: Newton alone at a
@@ -212,6 +221,8 @@ def relax(sim: Simulation, target=None) -> float:
         Moved in place.
     target : float, optional
         Γ/A (units of k); None: fixed box.
+    keep_shape : bool
+        With ``target``: the box scales at a fixed Lx/Ly (see :func:`fire`).
 
     Returns
     -------
@@ -225,12 +236,12 @@ def relax(sim: Simulation, target=None) -> float:
     """
     o = sim.opts
     if sim.frictional:
-        return fire(sim, target, o.friction_tolerance)
+        return fire(sim, target, o.friction_tolerance, keep_shape=keep_shape)
     if target is None and newton(sim, o.tolerance) < max(ACCEPT_RESIDUAL, o.tolerance):
         return sim.residual()  # the nearest minimum (e.g. linear response to a strain)
     fire_tol = POLISH_FIRE_START
     for _ in range(POLISH_ROUNDS):
-        fire(sim, target, fire_tol)
+        fire(sim, target, fire_tol, keep_shape=keep_shape)
         res = newton(sim, o.tolerance)
         if target is None or abs(
                 sim.pressure() / target - 1) < PRESSURE_SLACK * o.pressure_tolerance:

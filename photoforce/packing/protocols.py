@@ -35,6 +35,10 @@ LADDER_TOLERANCE = 1e-3  # coarse FIRE on each rung: max|F|/⟨f_n⟩ ...
 LADDER_PRESSURE_TOLERANCE = 1e-2  # ... and relative pressure; the final relax is exact
 LOAD_CYCLE = 2.0  # frictional: load to this × the target and back, mobilising f_t
 MAX_STRAIN = 0.1  # |ε| of one shear call: beyond, a pure shear is no small deformation
+SHEAR_STEP = 1e-4  # ε of one quasi-static increment of shear_to_stress_ratio: μ = 0.5 at
+# Γ/A = 1e-3 gains Δ(τ/γ) ≈ 0.03 per 1e-4 near τ/γ = 0.3
+SHEAR_GIVE_UP = 0.05  # total ε of shear_to_stress_ratio: far past yield (τ/γ saturates
+# by ε ≈ 2e-3 at μ = 0.5, Γ/A = 1e-3)
 
 
 def _check_jammed_inputs(n, pressure, size_ratio, large_fraction, friction) -> float:
@@ -187,10 +191,14 @@ def _resume(packing: Packing, opts: MinimiserOptions) -> Simulation:
 
 
 def shear_packing(packing: Packing, strain: float, *, steps: int = 1,
-                  **minimiser_options) -> Packing:
-    """Pure shear at constant area: Lx → Lx(1+ε), Ly → Ly/(1+ε), affine, re-minimise.
+                  pressure: float | None = None, **minimiser_options) -> Packing:
+    """Pure shear: Lx/Ly → (1+ε)² Lx/Ly in ``steps`` affine increments, re-minimised.
 
-    The box is held fixed while relaxing, so Γ changes (dilatancy); read ``pressure``,
+    At constant area (``pressure`` None) Lx → Lx(1+ε), Ly → Ly/(1+ε) and the box is held
+    fixed while relaxing, so Γ changes (dilatancy: a dense frictional packing at
+    Γ/A = 1e-3 sheared by 6 % ends at ~20× its pressure). At fixed pressure the aspect ratio is
+    imposed and the box scales as a whole while relaxing, to Γ/A = ``pressure``: the
+    quasi-static pure shear of a biax whose walls hold the pressure. Read ``pressure``,
     ``gamma``, ``tau`` of the result. Frictional packings keep their tangential spring
     history (f_t / k_t).
 
@@ -199,10 +207,13 @@ def shear_packing(packing: Packing, strain: float, *, steps: int = 1,
     packing : Packing
         The packing to shear (simulation units); not modified.
     strain : float
-        ε = δL/L, |ε| < 0.1 (the paper's range 1e-5…1e-3).
+        ε = δL/L of the aspect ratio, |ε| < 0.1 a call (1e-5…1e-3: linear response;
+        frictional packings reach their yield stress by a few 1e-3, in small steps).
     steps : int
         Equal increments, each a factor (1+ε)^(1/steps), relaxing after each: steps > 1
         is quasi-static shear.
+    pressure : float, optional
+        Γ/A (units of k) held while relaxing; None: constant area.
     **minimiser_options
         Fields of :class:`~photoforce.packing.engine.MinimiserOptions`;
         ``tangential_stiffness`` defaults to the packing's.
@@ -223,6 +234,8 @@ def shear_packing(packing: Packing, strain: float, *, steps: int = 1,
                            f"{strain!r}")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise PackingError(f"steps must be an integer >= 1, got {steps!r}")
+    if pressure is not None:
+        pressure = check_positive("pressure", pressure)
     minimiser_options.setdefault("tangential_stiffness", packing.tangential_stiffness)
     opts = MinimiserOptions.from_keywords(minimiser_options)
     sim = _resume(packing, opts)
@@ -231,5 +244,60 @@ def shear_packing(packing: Packing, strain: float, *, steps: int = 1,
     for _ in range(steps):
         sim.scale_box(np.array([factor, 1.0 / factor]))
         sim.maybe_rebuild()
-        relax(sim, target=None)
+        relax(sim, target=pressure, keep_shape=True)
     return sim.to_packing(strain=(1 + packing.strain) * (1 + strain) - 1)
+
+
+def shear_to_stress_ratio(packing: Packing, ratio: float, *, step: float = SHEAR_STEP,
+                          pressure: float | None = None, max_strain: float = SHEAR_GIVE_UP,
+                          **minimiser_options) -> Packing:
+    """Quasi-static pure shear in increments of ``step`` until τ/γ ≥ ``ratio``.
+
+    Each increment is :func:`shear_packing` (``pressure`` None: constant area; a number:
+    at that Γ/A). The first packing whose whole-packing τ/γ = (s1 − s2)/(s1 + s2) reaches
+    ``ratio`` is returned: the paper's sheared states sit at τ/γ ≈ 0.3, which frictional
+    packings (μ = 0.5) reach at ε ≈ 5e-4 at Γ/A = 1e-3 and keep (τ/γ ≈ 0.4 at yield);
+    frictionless ones yield below it (τ/γ ≈ 0.1).
+
+    Parameters
+    ----------
+    packing : Packing
+        The packing to shear (simulation units); not modified.
+    ratio : float
+        Target τ/γ, in (0, 1).
+    step : float
+        ε of one increment, in (0, ``max_strain``]; τ/γ overshoots ``ratio`` by at most
+        one increment's rise.
+    pressure : float, optional
+        Γ/A (units of k) held while relaxing; None: constant area.
+    max_strain : float
+        Total ε at which to give up, > 0.
+    **minimiser_options
+        Fields of :class:`~photoforce.packing.engine.MinimiserOptions`.
+
+    Returns
+    -------
+    Packing
+        The first sheared packing with τ/γ ≥ ``ratio``; its ``strain`` accumulates.
+
+    Raises
+    ------
+    PackingError
+        Bad arguments, a failed relaxation, or τ/γ still below ``ratio`` at
+        ``max_strain`` (e.g. a frictionless packing, which yields first).
+    """
+    if isinstance(ratio, bool) or not isinstance(ratio, int | float) or not 0 < ratio < 1:
+        raise PackingError(f"ratio must be a number in (0, 1), got {ratio!r}")
+    max_strain = check_positive("max_strain", max_strain)
+    if isinstance(step, bool) or not isinstance(step, int | float) or not (
+            0 < step <= min(max_strain, MAX_STRAIN)):
+        raise PackingError(f"step must be a number in (0, {min(max_strain, MAX_STRAIN):g}] "
+                           f"(max_strain and one shear call), got {step!r}")
+    sheared, strain = packing, 1.0
+    while sheared.tau < ratio * sheared.gamma:
+        if strain * (1 + step) - 1 > max_strain * (1 + 1e-9):
+            raise PackingError(f"τ/γ reached only {sheared.tau / sheared.gamma:.3f} < {ratio:g} "
+                               f"by strain {strain - 1:.3g} (max_strain {max_strain:g})")
+        sheared = shear_packing(sheared, step, pressure=pressure, **minimiser_options)
+        strain *= 1 + step
+    return sheared

@@ -68,7 +68,8 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     g["residual_fringes"] = [f.residual_fringes for f in fits]
     ph = model.photometry
     g["model_terms"] = ",".join(ph.terms)
-    g["gamma"], g["bandwidth"], g["leak"] = ph.gamma, ph.bandwidth, ph.leak
+    # the response exponent is not "gamma": that column is Γ_i = Tr Σ_i (photoforce.stress)
+    g["response_gamma"], g["bandwidth"], g["leak"] = ph.gamma, ph.bandwidth, ph.leak
     g["blur_px"], g["contact_width_px"] = ph.blur(scene), ph.contact_px
     g.attrs["photometry"] = {"terms": list(ph.terms), "gamma": ph.gamma,
                              "bandwidth": ph.bandwidth, "leak": ph.leak,

@@ -3,7 +3,9 @@
 A frame is calibrated on the grains with the most fringes (largest G²), where gain
 and force are not degenerate: their median levels serve every grain, one radius
 offset for all disks is fitted to the fringe image (a detector's radius bias moves
-the contact points), and the poor-fit limit follows the frame's own noise.
+the contact points), and the poor-fit limit follows the frame's own noise: the fits'
+typical misfit, and the image's pixel noise measured between the grains
+(:func:`noise_misfit`), which no fit can go below (:func:`misfit_cap`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pandas as pd
 from photoforce.solve.grain import GrainFit
 from photoforce.solve.model import grain_window
 from photoforce.solve.options import SolveOptions
+from photoforce.solve.photometry import encode_slope
 
 CALIBRATION_SHARE = 8  # at most 1/8 of a frame's grains calibrate it: most are fitted at its levels
 MIN_CALIBRATION_GRAINS = 4  # but at least four: their medians must not rest on one grain
@@ -109,18 +112,64 @@ def gap_level(image: np.ndarray, grains: pd.DataFrame, which) -> tuple[float, fl
     return level, MAD_SIGMA * float(np.median(np.abs(values - level)))
 
 
-def misfit_limit(fits: list[GrainFit], opts: SolveOptions) -> float:
+def level_noise(sigma: float, gain: float, background: float, gamma: float = 1.0) -> float:
+    """Pixel noise ``sigma`` (fractions of full scale, as recorded) as a misfit (× gain)
+    at levels (``gain``, ``background``: linear light): σ taken to linear light by the
+    response's slope at the mid level background + gain / 2
+    (:func:`~photoforce.solve.photometry.encode_slope`), over the gain."""
+    return sigma / float(encode_slope(background + 0.5 * gain, gamma)) / gain
+
+
+def noise_misfit(fits: list[GrainFit], sigma: float, gamma: float = 1.0) -> float:
+    """The image's pixel noise as a misfit (× gain): what a right fit leaves at the least.
+
+    Parameters
+    ----------
+    fits : list of GrainFit
+        Fits whose levels set the scale (gain, background: linear light, fractions of
+        full scale).
+    sigma : float
+        Pixel noise σ of the image as recorded (fractions of full scale; e.g.
+        :func:`photoforce.contacts.background_noise`, between the grains).
+    gamma : float
+        The response the fits were made under.
+
+    Returns
+    -------
+    float
+        Median over the fitted grains (gain > 0) of :func:`level_noise` at their
+        levels; 0 without any.
+    """
+    seen = [level_noise(sigma, f.gain, f.background, gamma)
+            for f in fits if f.theta is not None and np.isfinite(f.gain) and f.gain > 0]
+    return float(np.median(seen)) if seen else 0.0
+
+
+def misfit_cap(misfit: float, noise: float = 0.0) -> float:
+    """A misfit limit (× gain) as a bound on the model error beyond the image's own noise.
+
+    The misfit of a right fit is √(noise² + model error²): a limit ``misfit`` on the
+    model error is a limit √(misfit² + noise²) on the misfit, so that a noisy image's
+    right fits are not flagged for its noise (``noise``: :func:`noise_misfit`; 0 gives
+    ``misfit``).
+    """
+    return float(np.hypot(misfit, noise))
+
+
+def misfit_limit(fits: list[GrainFit], opts: SolveOptions, noise: float = 0.0) -> float:
     """RMS misfit (× gain) above which a fit in this frame is poor.
 
     ``misfit_noise`` times the median misfit of the frame's converged fits (the image
     noise and model error; the median is not moved by a minority of wrong branches), at
-    least ``misfit_floor`` and at most ``misfit_max``
-    (see :class:`~photoforce.solve.options.SolveOptions`).
+    least ``misfit_floor`` and at most ``misfit_max`` beyond the image's pixel noise
+    ``noise`` (× gain, :func:`noise_misfit`; :func:`misfit_cap`); without such fits
+    ``misfit`` beyond that noise (see :class:`~photoforce.solve.options.SolveOptions`).
     """
     seen = [f.misfit for f in fits if f.theta is not None and f.converged]
     if not seen:
-        return opts.misfit
-    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor, opts.misfit_max))
+        return misfit_cap(opts.misfit, noise)
+    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor,
+                         misfit_cap(opts.misfit_max, noise)))
 
 
 def mark_poor(fit: GrainFit) -> GrainFit:
@@ -130,7 +179,8 @@ def mark_poor(fit: GrainFit) -> GrainFit:
     return dataclasses.replace(fit, flag=",".join(["poor_fit", *filter(None, fit.flag.split(","))]))
 
 
-def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOptions):
+def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOptions,
+                      noise: float = 0.0):
     """One radius offset (px) for the frame's detected disks, from the fringe image.
 
     A detector's radius bias (a dark rim shading moves the particle image's half level
@@ -152,6 +202,9 @@ def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOpt
         Their fits at δ = 0.
     opts : SolveOptions
         The calibration's options (``misfit``, ``radius_range``).
+    noise : float
+        The image's pixel noise as a misfit (× gain, :func:`noise_misfit`): the limits
+        above are on the model error beyond it (:func:`misfit_cap`).
 
     Returns
     -------
@@ -161,9 +214,10 @@ def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOpt
         The calibration fits at δ (``fits`` as given for δ = 0).
     """
     seen = [f.misfit for f in fits if f.theta is not None]
-    top = RADIUS_MISFIT_SLACK * opts.misfit
+    top = RADIUS_MISFIT_SLACK * misfit_cap(opts.misfit, noise)
     if seen:  # a frame the model describes less well: its own typical misfit, up to misfit_max
-        top = max(top, min(opts.misfit_noise * float(np.median(seen)), opts.misfit_max))
+        top = max(top, min(opts.misfit_noise * float(np.median(seen)),
+                           misfit_cap(opts.misfit_max, noise)))
     good = [k for k, f in zip(order, fits, strict=True) if f.theta is not None and f.misfit <= top]
     if len(good) < MIN_RADIUS_GRAINS:
         return 0.0, fits

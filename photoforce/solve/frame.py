@@ -21,6 +21,7 @@ import pandas as pd
 
 from photoforce import photoelastic as pe
 from photoforce.config import Scene
+from photoforce.contacts import background_noise
 from photoforce.executor import Executor, make_executor
 from photoforce.solve.assemble import frame_tables
 from photoforce.solve.calibrate import (
@@ -31,8 +32,11 @@ from photoforce.solve.calibrate import (
     calibration_order,
     fit_radius_offset,
     gap_level,
+    level_noise,
     mark_poor,
+    misfit_cap,
     misfit_limit,
+    noise_misfit,
 )
 from photoforce.solve.grain import RESCUE_GAIN, GrainFit
 from photoforce.solve.job import FrameJob, FrameModel
@@ -52,6 +56,8 @@ from photoforce.solve.terms import (
 )
 from photoforce.tables import check_contacts, check_grains
 
+RESPONSE_QUANTILE = 25  # % of the calibration grains: responses compared on their best fits
+
 
 @dataclass(frozen=True)
 class _Calibration:
@@ -61,13 +67,20 @@ class _Calibration:
     ``seeds``: {position: (f_n, f_t)} of the solved calibration grains; ``limit``: the
     first poor-fit limit (× gain), from their noise; ``rescue``: False when the rescue
     of a calibration grain found nothing better (a frame whose fits cannot reach their
-    limit fails fast: no rescue in the later passes).
+    limit fails fast: no rescue in the later passes); ``sigma``: the image's pixel noise
+    between the grains (fractions of full scale) that the limits allow for.
     """
 
     model: FrameModel
     seeds: dict
     limit: float
     rescue: bool = True
+    sigma: float = 0.0
+
+    def noise(self, fits: list[GrainFit]) -> float:
+        """The image noise as a misfit (× gain) of ``fits`` under the frame's model
+        (:func:`~photoforce.solve.calibrate.noise_misfit`)."""
+        return noise_misfit(fits, self.sigma, self.model.photometry.gamma)
 
 
 def _first_photometry(opts: SolveOptions) -> Photometry:
@@ -88,22 +101,30 @@ class _Calibrator:
     """Fits and evidence of the frame's calibration grains (positions ``order``).
 
     ``quick``: their options (no rescue); ``refit_opts``: short refits from known
-    forces; ``trusted``: which of them the model terms are judged on (None: all fitted);
-    ``rescued``: see :meth:`fit`.
+    forces; ``sigma``: the image's pixel noise (fractions of full scale); ``trusted``:
+    which of them the model terms are judged on (None: all fitted); ``rescued``: see
+    :meth:`fit`.
     """
 
     job: FrameJob
     order: np.ndarray
     quick: SolveOptions
     refit_opts: SolveOptions
+    sigma: float = 0.0
     trusted: list[bool] | None = None
     rescued: bool | None = None
 
+    def noise(self, model: FrameModel, fits: list[GrainFit]) -> float:
+        """The image noise as a misfit (× gain) of ``fits`` made under ``model``
+        (:func:`~photoforce.solve.calibrate.noise_misfit`)."""
+        return noise_misfit(fits, self.sigma, model.photometry.gamma)
+
     def fit(self, model: FrameModel, rescue: SolveOptions) -> list[GrainFit]:
         """The calibration grains fitted from their own starts under ``model``; where their
-        median misfit is above ``rescue.misfit`` (a frame the model describes badly:
-        its calibration must not rest on wrong branches), those above it are fitted again
-        with ``rescue``'s rescue.
+        median misfit is above ``rescue.misfit`` beyond the image's noise
+        (:func:`~photoforce.solve.calibrate.misfit_cap`: a frame the model describes
+        badly: its calibration must not rest on wrong branches), those above it are
+        fitted again with ``rescue``'s rescue.
 
         The first of them (the most fringes) is the probe: only if its rescue lowers its
         cost by :data:`~photoforce.solve.grain.RESCUE_GAIN` are the others rescued.
@@ -112,9 +133,9 @@ class _Calibrator:
         """
         fits = self.job.fit(self.job.tasks(self.order, model, self.quick))
         seen = [f.misfit for f in fits if f.theta is not None]
-        poor = [k for k, f in enumerate(fits) if f.theta is not None
-                and f.misfit > rescue.misfit]
-        if not (poor and rescue.rescue_rounds and np.median(seen) > rescue.misfit):
+        top = misfit_cap(rescue.misfit, self.noise(model, fits))
+        poor = [k for k, f in enumerate(fits) if f.theta is not None and f.misfit > top]
+        if not (poor and rescue.rescue_rounds and np.median(seen) > top):
             return fits
         for batch in (poor[:1], poor[1:]):
             again = self.job.fit(self.job.tasks(self.order[batch], model, rescue))
@@ -145,37 +166,49 @@ class _Calibrator:
         return [None if i is None else next(found) for i in items]
 
     def typical_misfit(self, model: FrameModel, fits) -> float:
-        """Median over the calibration grains of the Box–Cox-normalised misfit per pixel
-        (unfitted grains count as infinite): compares fits under different responses."""
+        """Lower quartile (:data:`RESPONSE_QUANTILE`) over the calibration grains of the
+        Box–Cox-normalised misfit per pixel (unfitted grains count as infinite): compares
+        fits under different responses.
+
+        Not the median: a wrong fringe branch is one grain's failure to start, a wrong
+        response misfits every grain, so responses are compared on the grains each fits
+        best (on a linear 8-bit frame whose calibration grains were half on wrong
+        branches, the median preferred the sRGB response, whose best grain missed 50×
+        more than the linear response's five good ones).
+        """
         seen = [np.inf if e is None else e.rss / e.n for e in self.gather(model, fits)]
-        return float(np.median(seen))
+        return float(np.percentile(seen, RESPONSE_QUANTILE, method="lower"))
 
 
 def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
-               bit_depth: int | None) -> _Calibration:
+               bit_depth: int | None, sigma: float) -> _Calibration:
     """Model terms, levels and radius offset fitted on the ``count`` grains with the most
     fringes (:mod:`photoforce.solve.terms`, :mod:`photoforce.solve.calibrate`).
 
     Calibration fits that miss by more than ``misfit`` are fitted again with the rescue.
     Where the first fits (γ = 1, or the scene's γ) miss by more than ``misfit_max``, the
     sRGB response (:data:`~photoforce.solve.terms.SRGB_GAMMA`) is tried as the
-    response's start. Skipped (``levels`` kept, no offset, no terms, limit
-    ``opts.misfit``) when the levels are given and neither a radius offset nor a model
-    term is asked for.
+    response's start. Every limit here is on the model error beyond the image's pixel
+    noise ``sigma`` (fractions of full scale,
+    :func:`~photoforce.solve.calibrate.misfit_cap`). Skipped (``levels`` kept, no
+    offset, no terms, limit ``misfit`` beyond the noise) when the levels are given and
+    neither a radius offset nor a model term is asked for.
     """
     model = FrameModel(levels, 0.0, _first_photometry(opts))
     switches = _switches(opts)
     if levels is not None and not opts.radius_range > 0 and not any(
             v == "on" for v in switches.values()):
-        return _Calibration(model, {}, opts.misfit)
+        noise = level_noise(sigma, *levels, model.photometry.gamma)
+        return _Calibration(model, {}, misfit_cap(opts.misfit, noise), sigma=sigma)
     # Calibration only needs the grains that fit at once: no rescue here.
     quick = dataclasses.replace(opts, rescue_rounds=0)
     cal = _Calibrator(job, calibration_order(job.image, job.grains, count), quick,
                       dataclasses.replace(quick, max_iter=RADIUS_REFIT_ITER,
-                                          ftol=RADIUS_REFIT_FTOL))
+                                          ftol=RADIUS_REFIT_FTOL), sigma)
     fits = cal.fit(model, opts)
     seen = [f.misfit for f in fits if f.theta is not None]
-    if switches["response"] != "off" and (not seen or np.median(seen) > opts.misfit_max):
+    if switches["response"] != "off" and (not seen or np.median(seen) > misfit_cap(
+            opts.misfit_max, cal.noise(model, fits))):
         srgb = FrameModel(levels, 0.0, model.photometry.replace(gamma=SRGB_GAMMA))
         srgb_fits = cal.fit(srgb, quick)  # which response to start from: no rescue needed
         if cal.typical_misfit(srgb, srgb_fits) < cal.typical_misfit(model, fits):
@@ -185,16 +218,18 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
             moved = FrameModel(levels, delta, model.photometry)
             return job.fit(job.tasks(which, moved, options, starts))
 
-        offset, fits = fit_radius_offset(fit_at, cal.order, fits, quick)
+        offset, fits = fit_radius_offset(fit_at, cal.order, fits, quick, cal.noise(model, fits))
         model = FrameModel(levels, offset, model.photometry)
     r_px = float(np.median(job.grains["r_px"].to_numpy(float)[cal.order])) + model.radius_offset
     cal.trusted = _trusted(fits, opts)
     model, fits = select_terms(cal.refit, cal.gather, model, fits, switches, r_px, job.scene,
                                quantisation_noise(bit_depth), _first_photometry(opts))
-    model = _with_priors(job, model, cal.order, fits, levels, _trusted(fits, opts), opts.leak)
+    model = _with_priors(job, model, cal.order, fits, levels, _trusted(fits, opts), opts.leak,
+                         quantisation_noise(bit_depth))
     seeds = {k: (f.f_n, f.f_t) for k, f in zip(cal.order, fits, strict=True) if f.solved}
     # their noise: a first poor-fit limit; rescues that all failed here: none in the frame
-    return _Calibration(model, seeds, misfit_limit(fits, opts), cal.rescued is not False)
+    return _Calibration(model, seeds, misfit_limit(fits, opts, cal.noise(model, fits)),
+                        cal.rescued is not False, sigma)
 
 
 def _trusted(fits: list[GrainFit], opts: SolveOptions) -> list[bool]:
@@ -209,10 +244,10 @@ def _trusted(fits: list[GrainFit], opts: SolveOptions) -> list[bool]:
 
 
 def _with_priors(job: FrameJob, model: FrameModel, order, fits, levels,
-                 trusted: list[bool], switch: str) -> FrameModel:
+                 trusted: list[bool], switch: str, floor: float) -> FrameModel:
     """The model with the frame's levels (``levels`` as given, else from the ``trusted``
-    calibration fits, with the leak, ``switch``: :func:`_with_leak`), and the priors of
-    the per-grain terms."""
+    calibration fits, with the leak, ``switch`` and ``floor``: :func:`_with_leak`), and
+    the priors of the per-grain terms."""
     ph = model.photometry
     field = None
     if ph.illumination:
@@ -228,10 +263,12 @@ def _with_priors(job: FrameJob, model: FrameModel, order, fits, levels,
     if levels is not None:
         return FrameModel(levels, model.radius_offset, ph, field)
     found = calibrate_levels([f if ok else None for f, ok in zip(fits, trusted, strict=True)])
-    return _with_leak(job, FrameModel(found, model.radius_offset, ph, field), order, switch)
+    return _with_leak(job, FrameModel(found, model.radius_offset, ph, field), order, switch,
+                      floor)
 
 
-def _with_leak(job: FrameJob, model: FrameModel, order, switch: str) -> FrameModel:
+def _with_leak(job: FrameJob, model: FrameModel, order, switch: str,
+               floor: float) -> FrameModel:
     """The model with the dark field's leak ℓ, where the disks' fitted floor (the frame's
     background) stands above the gaps beside the calibration grains by more than
     :data:`~photoforce.solve.calibrate.LEAK_SIGMAS` pixel noises ("auto"; "on": any
@@ -241,7 +278,9 @@ def _with_leak(job: FrameJob, model: FrameModel, order, switch: str) -> FrameMod
     ℓ = (b − b_g) / gain, so that inside a disk b_g + gain (ℓ + (1 − ℓ) S) = b + g S
     as fitted, and only the light blurred across the rim changes. Frame-wide levels of
     a dark field only: per-grain levels (illumination) and a bright field, whose
-    modulation alone the leak lowers, absorb it.
+    modulation alone the leak lowers, absorb it. ``floor``: the image's quantisation
+    noise, the least pixel noise there is (the gaps of an 8-bit dark field can hold one
+    count alone: a spread of 0).
     """
     ph = model.photometry
     if switch == "off" or model.levels is None or ph.illumination or pe.outside_light(
@@ -251,14 +290,14 @@ def _with_leak(job: FrameJob, model: FrameModel, order, switch: str) -> FrameMod
     if gap is None:
         return model
     level = float(linearise(gap[0], ph.gamma))
-    noise = gap[1] * ph.gamma * max(gap[0], DARK_FLOOR) ** (ph.gamma - 1.0)
+    noise = max(gap[1], floor) * ph.gamma * max(gap[0], DARK_FLOOR) ** (ph.gamma - 1.0)
     gain, background = model.levels
-    floor = background - level
-    if not floor > (LEAK_SIGMAS * noise if switch == "auto" else 0.0):
+    lift = background - level
+    if not lift > (LEAK_SIGMAS * noise if switch == "auto" else 0.0):
         return model
-    leak = min(floor / (gain + floor), MAX_LEAK)
+    leak = min(lift / (gain + lift), MAX_LEAK)
     terms = tuple(t for t in TERMS if t in ph.terms or t == "leak")
-    return FrameModel((gain + floor, level), model.radius_offset,
+    return FrameModel((gain + lift, level), model.radius_offset,
                       ph.replace(leak=leak, terms=terms), model.field)
 
 
@@ -285,7 +324,7 @@ def _limit_refits(job: FrameJob, fits: list[GrainFit], cal: _Calibration,
     A misfit well above the frame's own noise is a wrong fringe branch. Returns the
     fits and the options with the limit as ``misfit`` (the first limit if not lowered).
     """
-    limit = misfit_limit(fits, opts)
+    limit = misfit_limit(fits, opts, cal.noise(fits))
     if not limit < cal.limit:
         return fits, dataclasses.replace(opts, misfit=cal.limit)
     opts = dataclasses.replace(opts, misfit=limit)
@@ -398,9 +437,11 @@ def solve_frame(
         one radius offset for all disks is fitted to the fringe image
         (:func:`photoforce.solve.calibrate.fit_radius_offset`); the output's r_px (and
         r) include it. Then every grain is fitted; the poor-fit limit becomes
-        ``misfit_noise`` × the frame's median misfit (not below ``misfit_floor``),
-        grains above it are refitted with the rescue, and poor fits restart from their
-        neighbours' reconciled forces (``network_rounds``).
+        ``misfit_noise`` × the frame's median misfit (not below ``misfit_floor``, not
+        above ``misfit_max`` beyond the image's pixel noise between the grains,
+        :func:`photoforce.solve.calibrate.misfit_cap`), grains above it are refitted
+        with the rescue, and poor fits restart from their neighbours' reconciled forces
+        (``network_rounds``).
     keep_model : bool
         Keep each grain's fitted model patch (:attr:`GrainFit.model`, in the image's
         encoding) in ``grains_out.attrs["model_patches"]``: {id: (window, patch)}.
@@ -444,7 +485,9 @@ def solve_frame(
     try:
         job = FrameJob.of(image, sat, grains, contacts, scene, keep_model, runner)
         levels = None if gain is None or background is None else (gain, background)
-        cal = _calibrate(job, opts, levels, calibration_grains, bit_depth)
+        sigma = background_noise(image, grains["x_px"], grains["y_px"], grains["r_px"],
+                                 floor=quantisation_noise(bit_depth))
+        cal = _calibrate(job, opts, levels, calibration_grains, bit_depth, sigma)
         if not cal.rescue:
             opts = dataclasses.replace(opts, rescue_rounds=0)
         fits = _main_pass(job, cal, opts, progress)

@@ -6,13 +6,22 @@
   per grain or fixed (calibrated once per frame by :func:`photoforce.solve.solve_frame`).
 - **Balance.** Force and torque balance of the grain as soft residual rows, weight
   ``balance_weight·√n_pixels / f_1`` (f_1: the force of one fringe at the grain's
-  diameter; ``balance_weight`` in fractions of full scale).
+  diameter; ``balance_weight`` in fractions of full scale). A frictionless grain of
+  two contacts not exactly opposite admits no balanced load but zero; its rows are
+  those of the two-force solution, equal normal loads
+  (:func:`~photoforce.solve.start.admitted_balance`).
 - **Start.** The gradient-map start (:mod:`photoforce.solve.start`); an LM run from
   there on the pixel-centre model (and, for ``restarts`` > 1, from the minima of a
   scale scan) lands in the basin of the final LM on the full sub-pixel model
   (:mod:`photoforce.solve.model`). If that fit's RMS misfit stays above
   ``misfit``·gain, the rescue supplies other starts and the best fit is kept; one
-  still above is flagged ``poor_fit``.
+  still above is flagged ``poor_fit``. A stiff grain (fringes finer than
+  :data:`NYQUIST` on more than :data:`STIFF_SHARE` of its pixels, where the gradient
+  map aliases) gets every rescue stage whatever its misfit.
+- **Resolution.** A fit whose fringes are finer than :data:`NYQUIST` on more than
+  :data:`UNRESOLVED_SHARE` of its pixels rests on aliased, blurred fringes, where a
+  branch a few fringes off fits about as well: unless it reproduces the image to
+  ``misfit_floor``, it is flagged ``poor_fit,unresolved`` (not trusted).
 - **Report.** RMS residual, converged flag, condition number of the weighted
   Jacobian, standard errors from the Gauss–Newton covariance (noise variance from the
   residual). Grains with one contact, cut by the image border (or flagged ``edge``),
@@ -39,7 +48,6 @@ from photoforce.solve.model import (
     sample_mask,
     saturated_pixels,
 )
-from photoforce.solve.network import balance_matrix
 from photoforce.solve.optimise import LMResult, levenberg_marquardt
 from photoforce.solve.options import SolveOptions, solve_options
 from photoforce.solve.photometry import (
@@ -49,7 +57,13 @@ from photoforce.solve.photometry import (
     linearise,
     residual_basis,
 )
-from photoforce.solve.start import balanced_start, gradient_start, rescue_starts, scale_scan
+from photoforce.solve.start import (
+    admitted_balance,
+    balanced_start,
+    gradient_start,
+    rescue_starts,
+    scale_scan,
+)
 
 LEVEL_PERCENTILES = (1, 99)  # the data's dark and bright ends: robust start levels
 GAIN_RANGE_SHARE = 0.5  # a fitted gain is at least this share of the data's range between them:
@@ -57,6 +71,12 @@ GAIN_RANGE_SHARE = 0.5  # a fitted gain is at least this share of the data's ran
 # in which the forces no longer move the model
 RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by this share
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
+NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; finer ones alias
+UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
+# on aliased, blurred fringes: a branch a few fringes off fits about as well (not trusted
+# unless its misfit is below ``misfit_floor``)
+STIFF_SHARE = 0.25  # on this share already the gradient map aliases: the rescue runs whatever
+# the misfit (a fit half a fringe off per contact stays below the poor-fit limit)
 
 
 @dataclass
@@ -284,11 +304,12 @@ def solve_grain(
         starts += scale_scan(fitting.rough.model, fitting.rough.data, starts[0],
                              fitting.levels, opts)[: opts.restarts - 1]
     best = _fit_from(fitting, starts)
-    if opts.rescue_rounds and fitting.problem.misfit(best) > opts.misfit:
+    stiff = unresolved_share(fitting.problem, best.p) > STIFF_SHARE  # every rescue stage runs
+    if opts.rescue_rounds and (stiff or fitting.problem.misfit(best) > opts.misfit):
         for rescue in rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, scene.frictionless):
             if rescue:
                 best = min(best, _fit_from(fitting, rescue, beat=best), key=lambda run: run.cost)
-            if fitting.problem.misfit(best) <= opts.misfit:
+            if not stiff and fitting.problem.misfit(best) <= opts.misfit:
                 break
     return _finish(best, fitting)
 
@@ -330,22 +351,24 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     margin = blur_half_width(scene.blur_px) + WINDOW_MARGIN_PX
     window, clipped = grain_window(x_px, y_px, r_px, margin, image.shape)
     k = beta.size
+    if not (edge or clipped):  # saturation first: a clipped disk shows no lit contacts
+        r0, r1, c0, c1 = window
+        patch = np.asarray(image[r0:r1, c0:c1], dtype=float)
+        cx, cy = x_px - c0, y_px - r0
+        clip = None if saturated is None else np.asarray(saturated)[r0:r1, c0:c1]
+        sat = saturated_pixels(patch, clip, bit_depth)
+        widen = _contact_widening(photometry, opts, r_px)
+        full = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True,
+                           widen_px=widen)
+        n_full = int(full.sum())
+        if n_full and sat[full].mean() > opts.max_saturated:
+            return unsolved(k, "saturated", n_full, window)
     if k == 0:
         return unsolved(0, "no_contacts", window=window)
     if edge or clipped:
         return unsolved(k, "edge", window=window)
     if k == 1:
         return unsolved(k, "one_contact", window=window)
-    r0, r1, c0, c1 = window
-    patch = np.asarray(image[r0:r1, c0:c1], dtype=float)
-    cx, cy = x_px - c0, y_px - r0
-    clip = None if saturated is None else np.asarray(saturated)[r0:r1, c0:c1]
-    sat = saturated_pixels(patch, clip, bit_depth)
-    widen = _contact_widening(photometry, opts, r_px)
-    full = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True, widen_px=widen)
-    n_full = int(full.sum())
-    if n_full and sat[full].mean() > opts.max_saturated:
-        return unsolved(k, "saturated", n_full, window)
     sample = sample_mask(patch.shape, cx, cy, r_px, beta, opts, excluded=sat, widen_px=widen)
     n_pix = int(sample.sum())
     if n_pix < _fewest_pixels(opts, k, scene.frictionless, photometry):
@@ -396,7 +419,7 @@ def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep
                             oversample=1, **build)
     f_1 = one_fringe_force(r_px, scene)
     n_pix = data.size
-    balance = balance_matrix(beta, frictionless) * (opts.balance_weight * np.sqrt(n_pix) / f_1)
+    balance = admitted_balance(beta, frictionless) * (opts.balance_weight * np.sqrt(n_pix) / f_1)
     given_levels = None if given[0] is None or given[1] is None else (float(given[0]),
                                                                       float(given[1]))
     tilt = photometry.illumination
@@ -454,6 +477,13 @@ def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None) -> LM
     return fitting.run(fitting.problem, best.p, opts.max_iter, opts.ftol)
 
 
+def unresolved_share(problem: GrainProblem, p: np.ndarray) -> float:
+    """Share of the fitted pixels whose model fringes at ``p`` are finer than
+    :data:`NYQUIST` (:meth:`~photoforce.solve.model.GrainModel.fringe_frequency`; 0 for a
+    model without sub-pixel samples)."""
+    return float(np.mean(problem.model.fringe_frequency(p[: problem.n_basis]) > NYQUIST))
+
+
 def _prior_cost(problem: GrainProblem, run: LMResult) -> float:
     """The part of a run's cost that is not pixel rows (balance and priors)."""
     r = run.residual[problem.data.size:]
@@ -494,8 +524,14 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
         f_n, f_t, f_n_err, f_t_err = theta[0::2], theta[1::2], err[0::2], err[1::2]
     misfit = float(np.sqrt(r_pix @ r_pix / n) / gain)
     flags = []
-    if misfit > opts.misfit:
+    # fringes mostly finer than the pixels: trusted only if it reproduces the image to the
+    # least limit a frame's noise gives (a branch a few fringes off leaves more)
+    unresolved = (unresolved_share(problem, run.p) > UNRESOLVED_SHARE
+                  and misfit > opts.misfit_floor)
+    if misfit > opts.misfit or unresolved:
         flags.append("poor_fit")
+    if unresolved:
+        flags.append("unresolved")
     if not run.converged:
         flags.append("not_converged")
     if cond > opts.max_cond:

@@ -318,8 +318,16 @@ class GrainModel:
         return spread[at] / (np.sqrt(2.0) * (1.0 - 1.0 / self.oversample))
 
     def light_many(self, qs: np.ndarray) -> np.ndarray:
-        """Light at the fitted pixels (n, L) for L basis vectors, the columns of (len q, L)."""
-        pixels = self.average @ self._partials(self.a @ qs, self.b @ qs, False)[0]
+        """Light at the fitted pixels (n, L) for L basis vectors, the columns of (k, L).
+
+        A column holds the first k entries of q (k ≤ :attr:`n_basis`; e.g. θ alone,
+        k = :attr:`n_forces`), the rest (residual coefficients) taken as zero.
+        """
+        k = qs.shape[0]
+        if k > self.n_basis:
+            raise ValueError(f"basis vectors of length {k}, the model has {self.n_basis}")
+        a, b = self.a[:, :k] @ qs, self.b[:, :k] @ qs
+        pixels = self.average @ self._partials(a, b, False)[0]
         pixels -= self.outside * self.fraction[:, None]
         out = np.concatenate([self.blur(pixels[:, i:i + BLUR_CHUNK])
                               for i in range(0, pixels.shape[1], BLUR_CHUNK)], axis=1)
@@ -371,12 +379,12 @@ class GrainProblem:
     def n_params(self) -> int:
         return self.n_basis + self.n_levels
 
-    def levels(self, p) -> np.ndarray:
+    def levels(self, p) -> tuple[float, float, float, float]:
         """(gain, background, g_x, g_y) at ``p`` (fractions of full scale)."""
         if self.fixed is not None:
-            return np.array([self.fixed[0], self.fixed[1], 0.0, 0.0])
+            return self.fixed[0], self.fixed[1], 0.0, 0.0
         lv = p[self.n_basis:]
-        return np.array([lv[0], lv[1], *(lv[2:4] if lv.size == 4 else (0.0, 0.0))])
+        return (lv[0], lv[1], lv[2], lv[3]) if lv.size == 4 else (lv[0], lv[1], 0.0, 0.0)
 
     def scale(self, p):
         """(gain, background) at parameters ``p`` (fractions of full scale)."""
@@ -406,7 +414,8 @@ class GrainProblem:
         """Model pixels (levels applied) at ``p``, the light and its Jacobian (or None)."""
         gain, background, g_x, g_y = self.levels(p)
         light, j_light = self.model.light(p[: self.n_basis], jac)
-        gain_map = gain + g_x * self.model.uv[:, 0] + g_y * self.model.uv[:, 1]
+        gain_map = (gain + g_x * self.model.uv[:, 0] + g_y * self.model.uv[:, 1]
+                    if self.n_levels == 4 else gain)
         return background + gain_map * light, light, gain_map, j_light
 
     def __call__(self, p, jac=True):
@@ -417,13 +426,13 @@ class GrainProblem:
             parts.append(self.residual_weight * p[self.m:self.n_basis])
         if self.level_prior is not None:
             mean, weight = self.level_prior
-            parts.append(weight * (self.levels(p) - mean))
+            parts.append(weight * (np.asarray(self.levels(p)) - mean))
         r = np.concatenate(parts)
         if not jac:
             return r, None
         n, k = self.data.size, self.n_basis
         j = np.zeros((r.size, self.n_params))
-        j[:n, :k] = gain_map[:, None] * j_light
+        j[:n, :k] = (gain_map[:, None] if self.n_levels == 4 else gain_map) * j_light
         row = n + self.balance.shape[0]
         j[n:row, : self.m] = self.balance
         if self.n_levels:

@@ -65,8 +65,10 @@ class SolveOptions:
     misfit_floor : float
         ... but not below this (fractions of the gain) ...
     misfit_max : float
-        ... nor above this: a quarter of the fringe contrast, beyond which the model does
-        not describe a grain whatever the frame.
+        ... nor above this beyond the image's own pixel noise (measured between the
+        grains, in units of the gain; the two added in quadrature): a quarter of the
+        fringe contrast of model error, beyond which the model does not describe a
+        grain whatever the frame. ``misfit`` too is a limit beyond that noise in a frame.
     rim_px : float
         Rim band excluded from the fit (px).
     contact_px, contact_frac : float

@@ -86,15 +86,17 @@ class GradientMap:
         mpp, radius, step = scene.meters_per_pixel, r_px * scene.meters_per_pixel, MAP_STEP_PX
         x, y = (cols[sel] - cx) * mpp, (rows[sel] - cy) * mpp
 
-        def basis(dx, dy):
-            a, b = pe.difference_basis(x + dx * mpp, y + dy * mpp, beta, radius)
-            return (a[:, 0::2], b[:, 0::2]) if frictionless else (a, b)
-
-        a, b = basis(0.0, 0.0)
-        (a1, b1), (a0, b0) = basis(step, 0.0), basis(-step, 0.0)
-        ax, bx = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
-        (a1, b1), (a0, b0) = basis(0.0, step), basis(0.0, -step)
-        ay, by = (a1 - a0) / (2 * step), (b1 - b0) / (2 * step)
+        # the bases at the pixels and at the four half-steps, in one call
+        shifts = ((0.0, 0.0), (step, 0.0), (-step, 0.0), (0.0, step), (0.0, -step))
+        a, b = pe.difference_basis(np.concatenate([x + dx * mpp for dx, _ in shifts]),
+                                   np.concatenate([y + dy * mpp for _, dy in shifts]),
+                                   beta, radius)
+        if frictionless:
+            a, b = a[:, 0::2], b[:, 0::2]
+        a, ax1, ax0, ay1, ay0 = np.split(a, len(shifts))
+        b, bx1, bx0, by1, by0 = np.split(b, len(shifts))
+        ax, bx = (ax1 - ax0) / (2 * step), (bx1 - bx0) / (2 * step)
+        ay, by = (ay1 - ay0) / (2 * step), (by1 - by0) / (2 * step)
         self.fringe_value, self.blur_px = scene.fringe_value, scene.blur_px
         # All six bases in one (6, n, m) stack: one product per evaluation.
         self._set_stack(np.stack((a, b, ax, ay, bx, by)))
@@ -110,72 +112,103 @@ class GradientMap:
         view._set_stack(self._stack[:, :, 0::2])
         return view
 
-    def _power(self, fx, fy):
+    def _power(self, freq, phase, derivatives=True):
         """Squared central-difference gradient of a plane fringe wave at each pixel's phase.
 
-        (fx, fy): fringes/px. The wave is sampled at 2×2 points per pixel (amplitude
-        cos(πf/2) per axis; above 0.5/px it aliases to f − round(f)), blurred (at the
-        aliased frequency) and central-differenced ((f sinc 2f)² = sin²(2πf)/(4π²));
-        ``phase`` (4I(1 − I) of the data) sets sin² 2πN. Returns (G, ∂G/∂fx, ∂G/∂fy).
+        ``freq``: (fx, fy) stacked on the first axis (fringes/px). The wave is sampled
+        at 2×2 points per pixel (amplitude cos(πf/2) per axis; above 0.5/px it aliases
+        to f − round(f)), blurred (at the aliased frequency) and central-differenced
+        ((f sinc 2f)² = sin²(2πf)/(4π²)); ``phase`` (4I(1 − I) of the data, broadcast
+        against f) sets sin² 2πN. Returns G and (∂G/∂fx, ∂G/∂fy) stacked like ``freq``
+        (None if ``derivatives`` is False).
         """
-        sx, cx1 = np.sin(np.pi * fx), np.cos(np.pi * fx)
-        sy, cy1 = np.sin(np.pi * fy), np.cos(np.pi * fy)
-        cx, cy = 0.5 * (1.0 + cx1), 0.5 * (1.0 + cy1)  # cos²(πf/2)
-        s2x, s2y = 2.0 * sx * cx1, 2.0 * sy * cy1  # sin 2πf
-        qx, qy = s2x * s2x, s2y * s2y
-        ax, ay = fx - np.round(fx), fy - np.round(fy)
+        # cos²(πf/2), sin πf and sin 2πf of both axes from t = tan(πf/2): one transcendental
+        t = np.tan((0.5 * np.pi) * freq)
+        c = 1.0 / (1.0 + t * t)  # cos²(πf/2)
+        s1 = (2.0 * t) * c  # sin πf
+        s2 = (2.0 * s1) * (2.0 * c - 1.0)  # sin 2πf = 2 sin πf cos πf
+        alias = freq - np.rint(freq)
         k = 4.0 * np.pi**2 * self.blur_px**2
-        e0 = 0.125 * np.exp(-k * (ax * ax + ay * ay))  # 0.5π²/(4π²) = 1/8
-        q = qx + qy
-        e = e0 * cx * cy
-        g = e * q
-        # d cos²(πf/2)/df = −(π/2) sin πf; sin 4πf = 2 sin 2πf cos 2πf
-        gx = e0 * cy * (-0.5 * np.pi * sx * q) + e * (4 * np.pi * s2x * (cx1 * cx1 - sx * sx)
-                                                     - 2 * k * ax * q)
-        gy = e0 * cx * (-0.5 * np.pi * sy * q) + e * (4 * np.pi * s2y * (cy1 * cy1 - sy * sy)
-                                                     - 2 * k * ay * q)
-        # At the pixel's phase: G = ¼ q (A² − 1 + 4I(1 − I)) = 2g + ¼ q (4I(1 − I) − 1).
-        u = 0.25 * (self.phase - 1.0)
-        return (2 * g + u * q, 2 * gx + u * 4 * np.pi * s2x * (cx1 * cx1 - sx * sx),
-                2 * gy + u * 4 * np.pi * s2y * (cy1 * cy1 - sy * sy))
+        e0 = 0.125 * np.exp(-k * (alias * alias).sum(axis=0))  # 0.5π²/(4π²) = 1/8
+        q = (s2 * s2).sum(axis=0)  # sin² 2πfx + sin² 2πfy
+        e = e0 * c[0] * c[1]
+        # At the pixel's phase: G = ¼ q (A² − 1 + 4I(1 − I)) = 2e q + ¼ q (4I(1 − I) − 1).
+        v = 2.0 * e + 0.25 * (phase - 1.0)
+        if not derivatives:
+            return v * q, None
+        # ∂G/∂fx = v ∂qx/∂fx − q (π e0 cy sin πfx + 4k e ax), d cos²(πf/2)/df = −(π/2) sin πf,
+        # ∂qx/∂fx = 4π sin 2πf cos 2πf, cos 2πf = 1 − 2 sin²πf (and x ↔ y)
+        h = (4.0 * np.pi) * s2 * (1.0 - 2.0 * s1 * s1)
+        return v * q, v * h - q * ((np.pi * e0) * c[::-1] * s1 + (4.0 * k) * e * alias)
 
     def line_cost(self, theta, direction, steps):
         """Misfit Σr² at θ + t·direction (N) for each t of ``steps`` (two basis products)."""
         base = (self._flat @ theta).reshape(6, 1, -1)
         slope = (self._flat @ direction).reshape(6, 1, -1)
         a, b, ax, ay, bx, by = base + np.asarray(steps, float)[None, :, None] * slope
-        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
-        fx = (a * ax + 4.0 * b * bx) / (n * self.fringe_value)
-        fy = (a * ay + 4.0 * b * by) / (n * self.fringe_value)
-        phase, self.phase = self.phase, self.phase[None, :]
-        try:
-            power = self._power(fx, fy)[0]
-        finally:
-            self.phase = phase
-        return ((power - self.data[None, :]) ** 2).sum(axis=1)
+        n = np.maximum(pe.stress_difference(a, b), 1e-300) * self.fringe_value
+        freq = np.stack((a * ax + 4.0 * b * bx, a * ay + 4.0 * b * by)) / n
+        power = self._power(freq, self.phase, derivatives=False)[0]
+        return ((power - self.data) ** 2).sum(axis=1)
 
     def __call__(self, theta, jac=True):
         """(residual, Jacobian) of the modelled minus the measured squared gradient at θ (N)."""
-        a, b, ax, ay, bx, by = (self._flat @ theta).reshape(6, -1)
-        n = np.maximum(np.hypot(a, 2.0 * b), 1e-300)
-        gx, gy = (a * ax + 4.0 * b * bx) / n, (a * ay + 4.0 * b * by) / n
-        fx, fy = gx / self.fringe_value, gy / self.fringe_value
-        power, px, py = self._power(fx, fy)
+        basis = (self._flat @ theta).reshape(6, -1)  # a, b, ax, ay, bx, by
+        a, b = basis[0], basis[1]
+        n = np.maximum(pe.stress_difference(a, b), 1e-300)
+        b4 = 4.0 * b
+        grad = (a * basis[2:4] + b4 * basis[4:6]) / n  # (gx, gy)
+        power, slope = self._power(grad / self.fringe_value, self.phase, jac)
         r = power - self.data
         if not jac:
             return r, None
         # ∂G/∂θ = (px ∂gx + py ∂gy)/f_σ with ∂g = (∂(a a' + 4 b b') − g ∂n)/n, ∂n = (a A + 4 b B)/n,
         # collected as one weighted sum of the six bases.
-        s = (px * gx + py * gy) / n
-        scale = 1.0 / (n * self.fringe_value)
-        coef = np.stack((px * ax + py * ay - s * a, 4.0 * (px * bx + py * by - s * b),
-                         px * a, py * a, 4.0 * px * b, 4.0 * py * b)) * scale
+        s = (slope * grad).sum(axis=0) / n
+        coef = np.empty_like(basis)
+        coef[0] = (slope * basis[2:4]).sum(axis=0) - s * a
+        coef[1] = 4.0 * ((slope * basis[4:6]).sum(axis=0) - s * b)
+        np.multiply(slope, a, out=coef[2:4])
+        np.multiply(slope, b4, out=coef[4:6])
+        coef *= 1.0 / (n * self.fringe_value)
         return r, np.einsum("kn,knm->nm", coef, self._stack, optimize=False)
 
 
-def balanced_start(theta, beta, mu, frictionless) -> np.ndarray:
-    """The load nearest to θ (N) that balances force and torque, projected onto the cone."""
+def admitted_balance(beta, frictionless) -> np.ndarray:
+    """The balance rows (ΣFx, ΣFy[, Σf_t]) that a grain's loads can meet without vanishing.
+
+    :func:`~photoforce.solve.network.balance_matrix`, except where it admits no load
+    but zero: a frictionless grain of two contacts that are not exactly opposite (two
+    radial forces balance only if they are collinear). A body under two forces is in
+    equilibrium when they are equal, opposite and along the line joining their points;
+    the frictionless model holds the normal parts of that pair, equal at both contacts
+    (their tangential parts, ± F sin(δ/2) for contacts δ from opposite, are what the
+    model leaves out). So the balance's weakest direction, the equal pair, is dropped:
+    the rows keep f_n,0 = f_n,1 and the pixels fit the common load. For contacts
+    exactly opposite this is the balance itself.
+
+    Parameters
+    ----------
+    beta : array_like
+        Contact angles (rad).
+    frictionless : bool
+        θ holds f_n only.
+
+    Returns
+    -------
+    numpy.ndarray
+        (2 or 3, len θ): rows in the units of ``balance_matrix`` (N per N).
+    """
     bal = balance_matrix(beta, frictionless)
+    if bal.shape[1] > bal.shape[0]:  # a null space of nonzero loads
+        return bal
+    u, s, vt = np.linalg.svd(bal, full_matrices=False)
+    return (u[:, :-1] * s[:-1]) @ vt[:-1]
+
+
+def balanced_start(theta, beta, mu, frictionless) -> np.ndarray:
+    """The load nearest to θ (N) that meets :func:`admitted_balance`, projected onto the cone."""
+    bal = admitted_balance(beta, frictionless)
     theta = theta - bal.T @ np.linalg.lstsq(bal @ bal.T, bal @ theta, rcond=None)[0]
     return project_cone(theta, mu, frictionless)
 
