@@ -55,12 +55,12 @@ def test_no_term_where_the_image_has_no_departure(packed):
     frame = synth.render_frame(grains, contacts, SCENE, shape, camera=Camera(), seed=1)
     out, error, share = solve_rendered(frame, contacts)
     assert out.attrs["photometry"]["terms"] == [] and (out["model_terms"] == "").all()
-    assert out["gamma"].iloc[0] == 1.0 and out["blur_px"].iloc[0] == SCENE.blur_px
+    assert out["response_gamma"].iloc[0] == 1.0 and out["blur_px"].iloc[0] == SCENE.blur_px
     assert error < 0.005 and share == 1.0
 
 
 @pytest.mark.parametrize("effects, term, value, fitted", [
-    (Effects(gamma=2.2), "response", "gamma", (2.0, 2.6)),
+    (Effects(gamma=2.2), "response", "response_gamma", (2.0, 2.6)),
     (Effects(bandwidth=0.05), "bandwidth", "bandwidth", (0.04, 0.055)),
     (Effects(leak=0.03), "leak", "leak", (0.02, 0.04)),
     (Effects(psf="defocus"), "blur", "blur_px", (0.75, 0.9)),
@@ -92,10 +92,11 @@ def test_a_term_switched_off_is_off_and_on_is_fitted(packed):
     off = SCENE.replace(solve_settings={t: "off" for t in (
         "response", "blur", "bandwidth", "contact_width", "leak", "illumination", "residual")})
     out, *_ = solve_rendered(frame, contacts, off)
-    assert out.attrs["photometry"]["terms"] == [] and out["gamma"].iloc[0] == 1.0
+    assert out.attrs["photometry"]["terms"] == [] and out["response_gamma"].iloc[0] == 1.0
     given = SCENE.replace(solve_settings={"gamma": 2.2})
     out, error, _ = solve_rendered(frame, contacts, given)
-    assert out["gamma"].iloc[0] == 2.2 and "response" not in out.attrs["photometry"]["terms"]
+    assert out["response_gamma"].iloc[0] == 2.2
+    assert "response" not in out.attrs["photometry"]["terms"]
     assert error <= 0.02
 
 
