@@ -153,3 +153,36 @@ def test_stiff_grain_half_a_fringe_off_is_rescued(monkeypatch):
     monkeypatch.setattr(grain, "STIFF_SHARE", 1.0)  # the rescue on the misfit alone
     plain = solve.solve_grain(image, cx, cy, R_PX, beta, scene(0.5), **kw)
     assert plain.solved and plain.misfit < 0.06 and error(plain, f_n, f_t) > WRONG
+
+
+def test_a_stiff_frame_is_calibrated_on_grains_that_fit_and_passes_no_wrong_force():
+    """bench_robust's 8-fringe frictionless frame (40 walled disks, r = 30 px, the
+    independent renderer, detection included): its most-fringed grains, which calibrate
+    the frame, all fitted poorly before their levels were known, so the levels (gain 0.75
+    against 0.9) and the model terms rested on wrong fits and the forces passed as
+    solved at ~100 % error. Poor calibration grains are now replaced by the next by G²."""
+    from photoforce import truth
+    from photoforce.api import reduce_frame
+    from photoforce.io import frame_from_arrays
+    from photoforce.packing import jammed_packing, packing_to_scene
+
+    packing = jammed_packing(40, 1e-3, friction=0.0, walls=True, seed=1)
+    grains, contacts, info = packing_to_scene(packing, radius_px_small=R_PX,
+                                              meters_per_pixel=MPP, fringe_value=FS,
+                                              mean_fringes=8.0)
+    camera = Camera(photons=4000.0, read_noise=0.002, blur_px=BLUR)
+    scene = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=0.0, walls=True,
+                  blur_px=BLUR, size_classes=(SizeClass("small", R_PX),
+                                              SizeClass("large", 1.4 * R_PX)))
+    frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                            Effects(), camera, seed=1, walls_px=info["walls_px"])
+    result = reduce_frame(frame_from_arrays("stiff", frame.fringe, frame.particle), scene)
+    solved = result.grains["solved"].to_numpy(bool)
+    assert np.median(result.grains["i0"].to_numpy()[solved]) == pytest.approx(camera.gain,
+                                                                              rel=0.03)
+    table = truth.compare_forces(result.grains, result.contacts, frame.grains, contacts)
+    loaded = table[table["load"] > 0.1]
+    errors = loaded.loc[loaded["solved"], "error"]
+    assert loaded["solved"].mean() > 0.4
+    assert errors.median() < 0.02
+    assert (errors > WRONG).sum() == 0

@@ -53,7 +53,8 @@ def grain_g2(image: np.ndarray, x_px: float, y_px: float, r_px: float) -> float:
     return float(np.mean(gx**2 + gy**2))
 
 
-def calibration_order(image: np.ndarray, grains: pd.DataFrame, count: int) -> np.ndarray:
+def calibration_order(image: np.ndarray, grains: pd.DataFrame,
+                      count: int | None) -> np.ndarray:
     """Positions of the calibration grains: most fringes (largest G²) first.
 
     Parameters
@@ -62,9 +63,10 @@ def calibration_order(image: np.ndarray, grains: pd.DataFrame, count: int) -> np
         Fringe image (fractions of full scale).
     grains : pandas.DataFrame
         ``x_px``, ``y_px``, ``r_px``.
-    count : int
+    count : int or None
         Wanted; at most an eighth of the grains (:data:`CALIBRATION_SHARE`), at least
-        :data:`MIN_CALIBRATION_GRAINS`.
+        :data:`MIN_CALIBRATION_GRAINS`. None: every grain, ranked (the spares that
+        replace calibration grains whose fits are unresolved).
 
     Returns
     -------
@@ -72,8 +74,10 @@ def calibration_order(image: np.ndarray, grains: pd.DataFrame, count: int) -> np
         Row positions in ``grains``.
     """
     g2 = np.array([grain_g2(image, row.x_px, row.y_px, row.r_px) for row in grains.itertuples()])
-    count = min(count, max(MIN_CALIBRATION_GRAINS, len(grains) // CALIBRATION_SHARE))
-    return np.argsort(-g2)[:count]
+    ranked = np.argsort(-g2)
+    if count is None:
+        return ranked
+    return ranked[:min(count, max(MIN_CALIBRATION_GRAINS, len(grains) // CALIBRATION_SHARE))]
 
 
 def calibrate_levels(fits: list[GrainFit | None]) -> tuple[float, float] | None:

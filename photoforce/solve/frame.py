@@ -57,6 +57,7 @@ from photoforce.solve.terms import (
 from photoforce.tables import check_contacts, check_grains
 
 RESPONSE_QUANTILE = 25  # % of the calibration grains: responses compared on their best fits
+RESOLVE_ROUNDS = 3  # unresolved calibration grains replaced by the next by G² this often
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,35 @@ class _Calibrator:
                 break
         return fits
 
+    def resolved(self, model: FrameModel, fits: list[GrainFit],
+                 spares: np.ndarray) -> list[GrainFit]:
+        """The calibration without grains whose fits are ``unresolved``.
+
+        Fringes finer than the pixels on most of a disk (the most-fringed grains of a
+        stiff frame) are fitted about as well by a branch a few fringes off: such a fit
+        tells nothing of the levels, the radius offset or the model terms. Each is
+        replaced by the next grain by G² from ``spares`` (positions, best first), up to
+        :data:`RESOLVE_ROUNDS` times; those still unresolved are then left out, unless
+        none is resolved (the frame is calibrated as before, and its fits say so).
+        """
+        used = set(self.order.tolist())
+        spares = [k for k in spares if k not in used]
+        order = self.order.copy()
+        for _ in range(RESOLVE_ROUNDS):
+            bad = [k for k, f in enumerate(fits) if _untrusted(f)]
+            take = spares[:len(bad)]
+            if not take:
+                break
+            spares = spares[len(take):]
+            for k, new in zip(bad, self.job.fit(self.job.tasks(np.array(take), model,
+                                                                 self.quick)), strict=False):
+                order[k], fits[k] = take[bad.index(k)], new
+        keep = [k for k, f in enumerate(fits) if not _untrusted(f)]
+        if keep and len(keep) < len(fits):
+            order, fits = order[keep], [fits[k] for k in keep]
+        self.order = order
+        return fits
+
     def refit(self, model: FrameModel, fits: list[GrainFit]) -> list[GrainFit]:
         """The calibration grains refitted under ``model`` from the forces of ``fits``."""
         starts = {k: (f.f_n, f.f_t) for k, f in zip(self.order, fits, strict=True)
@@ -205,7 +235,8 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
     cal = _Calibrator(job, calibration_order(job.image, job.grains, count), quick,
                       dataclasses.replace(quick, max_iter=RADIUS_REFIT_ITER,
                                           ftol=RADIUS_REFIT_FTOL), sigma)
-    fits = cal.fit(model, opts)
+    fits = cal.resolved(model, cal.fit(model, opts),
+                        calibration_order(job.image, job.grains, None))
     seen = [f.misfit for f in fits if f.theta is not None]
     if switches["response"] != "off" and (not seen or np.median(seen) > misfit_cap(
             opts.misfit_max, cal.noise(model, fits))):
@@ -230,6 +261,11 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
     # their noise: a first poor-fit limit; rescues that all failed here: none in the frame
     return _Calibration(model, seeds, misfit_limit(fits, opts, cal.noise(model, fits)),
                         cal.rescued is not False, sigma)
+
+
+def _untrusted(fit: GrainFit) -> bool:
+    """A calibration fit that must not calibrate the frame: unresolved or poor."""
+    return "unresolved" in fit.flag or "poor_fit" in fit.flag
 
 
 def _trusted(fits: list[GrainFit], opts: SolveOptions) -> list[bool]:
