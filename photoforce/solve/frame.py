@@ -158,26 +158,27 @@ class _Calibrator:
         stiff frame) are fitted about as well by a branch a few fringes off: such a fit
         tells nothing of the levels, the radius offset or the model terms. Each is
         replaced by the next grain by G² from ``spares`` (positions, best first), up to
-        :data:`RESOLVE_ROUNDS` times; those still unresolved are then left out, unless
-        none is resolved (the frame is calibrated as before, and its fits say so).
+        :data:`RESOLVE_ROUNDS` times; so is a poor or missing fit. Those still untrusted
+        are then left out, unless none fits: then the first choice stays (a frame the
+        model does not describe is calibrated as before, and its fits say so).
         """
         used = set(self.order.tolist())
         spares = [k for k in spares if k not in used]
-        order = self.order.copy()
+        order, mixed = self.order.copy(), list(fits)
         for _ in range(RESOLVE_ROUNDS):
-            bad = [k for k, f in enumerate(fits) if _untrusted(f)]
+            bad = [k for k, f in enumerate(mixed) if _untrusted(f)]
             take = spares[:len(bad)]
             if not take:
                 break
             spares = spares[len(take):]
             for k, new in zip(bad, self.job.fit(self.job.tasks(np.array(take), model,
                                                                  self.quick)), strict=False):
-                order[k], fits[k] = take[bad.index(k)], new
-        keep = [k for k, f in enumerate(fits) if not _untrusted(f)]
-        if keep and len(keep) < len(fits):
-            order, fits = order[keep], [fits[k] for k in keep]
-        self.order = order
-        return fits
+                order[k], mixed[k] = take[bad.index(k)], new
+        keep = [k for k, f in enumerate(mixed) if not _untrusted(f)]
+        if not keep:  # no grain fits under this model: the first choice stays
+            return fits
+        self.order = order[keep]
+        return [mixed[k] for k in keep]
 
     def refit(self, model: FrameModel, fits: list[GrainFit]) -> list[GrainFit]:
         """The calibration grains refitted under ``model`` from the forces of ``fits``."""
@@ -264,8 +265,8 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
 
 
 def _untrusted(fit: GrainFit) -> bool:
-    """A calibration fit that must not calibrate the frame: unresolved or poor."""
-    return "unresolved" in fit.flag or "poor_fit" in fit.flag
+    """A calibration fit that must not calibrate the frame: none, unresolved or poor."""
+    return fit.theta is None or "unresolved" in fit.flag or "poor_fit" in fit.flag
 
 
 def _trusted(fits: list[GrainFit], opts: SolveOptions) -> list[bool]:
