@@ -64,9 +64,8 @@ def calibration_order(image: np.ndarray, grains: pd.DataFrame,
     grains : pandas.DataFrame
         ``x_px``, ``y_px``, ``r_px``.
     count : int or None
-        Wanted; at most an eighth of the grains (:data:`CALIBRATION_SHARE`), at least
-        :data:`MIN_CALIBRATION_GRAINS`. None: every grain, ranked (the spares that
-        replace calibration grains whose fits are unresolved).
+        Wanted (:func:`calibration_count`). None: every grain, ranked (the calibration
+        grains first, then the spares that replace those whose fits are untrusted).
 
     Returns
     -------
@@ -75,9 +74,13 @@ def calibration_order(image: np.ndarray, grains: pd.DataFrame,
     """
     g2 = np.array([grain_g2(image, row.x_px, row.y_px, row.r_px) for row in grains.itertuples()])
     ranked = np.argsort(-g2)
-    if count is None:
-        return ranked
-    return ranked[:min(count, max(MIN_CALIBRATION_GRAINS, len(grains) // CALIBRATION_SHARE))]
+    return ranked if count is None else ranked[:calibration_count(len(grains), count)]
+
+
+def calibration_count(n_grains: int, count: int) -> int:
+    """How many grains calibrate a frame of ``n_grains``: ``count``, at most an eighth of
+    the grains (:data:`CALIBRATION_SHARE`), at least :data:`MIN_CALIBRATION_GRAINS`."""
+    return min(count, max(MIN_CALIBRATION_GRAINS, n_grains // CALIBRATION_SHARE))
 
 
 def calibrate_levels(fits: list[GrainFit | None]) -> tuple[float, float] | None:

@@ -29,6 +29,7 @@ from photoforce.solve.calibrate import (
     RADIUS_REFIT_FTOL,
     RADIUS_REFIT_ITER,
     calibrate_levels,
+    calibration_count,
     calibration_order,
     fit_radius_offset,
     gap_level,
@@ -152,28 +153,26 @@ class _Calibrator:
 
     def resolved(self, model: FrameModel, fits: list[GrainFit],
                  spares: np.ndarray) -> list[GrainFit]:
-        """The calibration without grains whose fits are ``unresolved``.
+        """The calibration without grains whose fits are missing, poor or ``unresolved``.
 
         Fringes finer than the pixels on most of a disk (the most-fringed grains of a
         stiff frame) are fitted about as well by a branch a few fringes off: such a fit
         tells nothing of the levels, the radius offset or the model terms. Each is
-        replaced by the next grain by G² from ``spares`` (positions, best first), up to
+        replaced by the next grain by G² from ``spares`` (positions after the calibration
+        grains, best first), up to
         :data:`RESOLVE_ROUNDS` times; so is a poor or missing fit. Those still untrusted
         are then left out, unless none fits: then the first choice stays (a frame the
         model does not describe is calibrated as before, and its fits say so).
         """
-        used = set(self.order.tolist())
-        spares = [k for k in spares if k not in used]
         order, mixed = self.order.copy(), list(fits)
         for _ in range(RESOLVE_ROUNDS):
             bad = [k for k, f in enumerate(mixed) if _untrusted(f)]
-            take = spares[:len(bad)]
-            if not take:
+            take, spares = spares[:len(bad)], spares[len(bad):]
+            if not len(take):
                 break
-            spares = spares[len(take):]
-            for k, new in zip(bad, self.job.fit(self.job.tasks(np.array(take), model,
-                                                                 self.quick)), strict=False):
-                order[k], mixed[k] = take[bad.index(k)], new
+            again = self.job.fit(self.job.tasks(take, model, self.quick))
+            for k, position, new in zip(bad, take, again, strict=False):
+                order[k], mixed[k] = position, new
         keep = [k for k, f in enumerate(mixed) if not _untrusted(f)]
         if not keep:  # no grain fits under this model: the first choice stays
             return fits
@@ -233,11 +232,11 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
         return _Calibration(model, {}, misfit_cap(opts.misfit, noise), sigma=sigma)
     # Calibration only needs the grains that fit at once: no rescue here.
     quick = dataclasses.replace(opts, rescue_rounds=0)
-    cal = _Calibrator(job, calibration_order(job.image, job.grains, count), quick,
+    ranked = calibration_order(job.image, job.grains, None)
+    cal = _Calibrator(job, ranked[:calibration_count(len(job.grains), count)], quick,
                       dataclasses.replace(quick, max_iter=RADIUS_REFIT_ITER,
                                           ftol=RADIUS_REFIT_FTOL), sigma)
-    fits = cal.resolved(model, cal.fit(model, opts),
-                        calibration_order(job.image, job.grains, None))
+    fits = cal.resolved(model, cal.fit(model, opts), ranked[len(cal.order):])
     seen = [f.misfit for f in fits if f.theta is not None]
     if switches["response"] != "off" and (not seen or np.median(seen) > misfit_cap(
             opts.misfit_max, cal.noise(model, fits))):
