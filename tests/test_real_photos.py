@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial import cKDTree
 
+from photoforce.api import reduce_frame
 from photoforce.config import load_scene
 from photoforce.contacts import find_contacts
 from photoforce.detect import detect_frame
@@ -59,6 +60,25 @@ def test_crop_and_full_frame_give_the_same_answer(shared_data):
     for x, y in ((728, 225), (552, 735)):
         idle = full.id[np.hypot(full.x_px - x, full.y_px - y) < 10].item()
         assert not full_c[(full_c.i == idle) | (full_c.j == idle)].valid.any()
+
+
+def test_crop_and_full_frame_give_the_same_forces(shared_data):
+    """Through the whole solve: the same calibration, model terms and forces. A disk
+    near the crop's border is fitted as in the full frame (its blur's reach past the disk
+    is modelled, not cut), so the crop's calibration does not lose it."""
+    crop = reduce_frame(shared_data / "pegs_step09-0001.jpg",
+                        load_scene(SCENES / "pegs_step09.toml"), executor="serial")
+    full = reduce_frame(shared_data / "real" / "pegs2_step09-0001_full.tif",
+                        load_scene(SCENES / "pegs2_full.toml"), executor="serial")
+    assert crop.grains.attrs["photometry"] == pytest.approx(full.grains.attrs["photometry"])
+    assert (crop.grains.flag == full.grains.flag).all()
+    assert crop.summary()["solved_share"] >= 0.9
+    keys = ["i", "j", "wall"]
+    f_crop = crop.contacts.set_index(keys).sort_index()
+    f_full = full.contacts.set_index(keys).sort_index()
+    assert f_crop.index.equals(f_full.index)
+    assert np.allclose(f_crop[["f_n", "f_t"]], f_full[["f_n", "f_t"]], rtol=1e-6,
+                       atol=1e-9, equal_nan=True)
 
 
 def test_contacts_agree_with_pegs2s_list(shared_data):

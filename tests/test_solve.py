@@ -183,6 +183,29 @@ def test_grain_cut_by_the_border_is_flagged():
     assert flagged.flag == "edge"
 
 
+def test_a_grain_whose_blur_window_the_border_cuts_fits_as_in_a_wider_frame():
+    """The disk lies inside the image, only the blur's reach past it does not: the fit is
+    the one in a frame with more rows below (before, such a grain was flagged ``edge`` or
+    fitted on a clipped model, so a crop and its full frame disagreed)."""
+    camera = Camera(background=0.0, gain=1.0, blur_px=2.0, photons=None, read_noise=0.0,
+                    bit_depth=16)
+    scene = make_scene(blur=camera.blur_px)
+    rng = np.random.default_rng(3)
+    beta, f_n, f_t = balanced_load(rng, 3, 2.0, 30)
+    wide, cx, cy = render_grain(beta, f_n, f_t, 30, scene, camera=camera)
+    bottom = int(np.ceil(cy + 30)) + 2  # two rows past the disk: fewer than the blur's reach
+    crop = wide[:bottom]
+    fits = [solve.solve_grain(image, cx, cy, 30, beta, scene, gain=1.0, background=0.0,
+                              keep_model=True)
+            for image in (wide, crop)]
+    assert fits[1].flag == "" and fits[0].flag == ""
+    assert np.allclose(fits[1].f_n, fits[0].f_n, rtol=1e-9, atol=0)
+    assert np.allclose(fits[1].f_t, fits[0].f_t, rtol=1e-9, atol=1e-12)
+    assert np.max(force_error(fits[1], f_n, f_t)) < 0.01
+    r0, r1, c0, c1 = fits[1].window
+    assert r1 == crop.shape[0] and fits[1].model.shape == (r1 - r0, c1 - c0)
+
+
 def test_saturated_pixels_are_left_out_or_the_grain_flagged():
     scene = make_scene()
     rng = np.random.default_rng(3)

@@ -169,7 +169,9 @@ class GrainFitting:
     ``levels``: start (gain, background); ``start_levels``: the start of the fitted
     level parameters (empty when calibrated); ``raw``: the image values at the fitted
     pixels as recorded (before the response is undone); ``patch``, ``cx``, ``cy``,
-    ``sample``: the patch as recorded, the disk centre in it (px) and the fitted pixels.
+    ``sample``: the patch as recorded, the disk centre in it (px) and the fitted pixels;
+    ``pad``: rows and columns (top, bottom, left, right) of the patch past the image
+    border, outside ``window``.
     """
 
     problem: GrainProblem
@@ -188,6 +190,7 @@ class GrainFitting:
     cx: float
     cy: float
     sample: np.ndarray
+    pad: tuple[int, int, int, int] = (0, 0, 0, 0)
 
     @property
     def polish(self) -> bool:
@@ -332,9 +335,9 @@ def grain_fitting(image, x_px, y_px, r_px, beta, scene: Scene, *, options=None, 
                         photometry)
     if isinstance(prepared, GrainFit):
         return prepared
-    patch, cx, cy, sample, window = prepared
+    patch, cx, cy, sample, (window, pad) = prepared
     return _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, (gain, background), window,
-                    keep_model, photometry, level_prior, rough)
+                    keep_model, photometry, level_prior, rough, pad)
 
 
 def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge, photometry):
@@ -344,18 +347,24 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     -------
     GrainFit or tuple
         An unsolved fit (no_contacts, edge, one_contact, saturated, too_few_pixels), or
-        (patch, cx, cy, sample, window): the patch (fractions of full scale, as
-        recorded), the disk centre in it (px), the bool mask of the fitted pixels and
-        (r0, r1, c0, c1).
+        (patch, cx, cy, sample, (window, pad)): the patch (fractions of full scale, as
+        recorded; widened past the image border by repeating its last pixels where the
+        border cuts the window but not the disk), the disk centre in it (px), the bool
+        mask of the fitted pixels, the window (r0, r1, c0, c1) in ``image`` and the
+        widening (top, bottom, left, right; px).
     """
     margin = blur_half_width(scene.blur_px) + WINDOW_MARGIN_PX
-    window, clipped = grain_window(x_px, y_px, r_px, margin, image.shape)
+    window, _ = grain_window(x_px, y_px, r_px, margin, image.shape)
+    _, clipped = grain_window(x_px, y_px, r_px, 0.0, image.shape)  # the border cuts the disk
     k = beta.size
     if not (edge or clipped):  # saturation first: a clipped disk shows no lit contacts
         r0, r1, c0, c1 = window
-        patch = np.asarray(image[r0:r1, c0:c1], dtype=float)
-        cx, cy = x_px - c0, y_px - r0
-        clip = None if saturated is None else np.asarray(saturated)[r0:r1, c0:c1]
+        pad = _border_pad(x_px, y_px, r_px, margin, window)
+        widths = ((pad[0], pad[1]), (pad[2], pad[3]))
+        patch = np.pad(np.asarray(image[r0:r1, c0:c1], dtype=float), widths, mode="edge")
+        cx, cy = x_px - c0 + pad[2], y_px - r0 + pad[0]
+        clip = None if saturated is None else np.pad(np.asarray(saturated)[r0:r1, c0:c1],
+                                                     widths)
         sat = saturated_pixels(patch, clip, bit_depth)
         widen = _contact_widening(photometry, opts, r_px)
         full = sample_mask(patch.shape, cx, cy, r_px, beta, opts, every_pixel=True,
@@ -373,7 +382,17 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     n_pix = int(sample.sum())
     if n_pix < _fewest_pixels(opts, k, scene.frictionless, photometry):
         return unsolved(k, "too_few_pixels", n_pix, window)
-    return patch, cx, cy, sample, window
+    return patch, cx, cy, sample, (window, pad)
+
+
+def _border_pad(x_px, y_px, r_px, margin, window) -> tuple[int, int, int, int]:
+    """Rows and columns (top, bottom, left, right) that the image border takes off a whole
+    disk's window: the blur's reach past the disk is modelled all the same (those pixels
+    are never fitted), so a disk near the border is fitted as it would be in a wider frame
+    (a crop and its full frame give one answer)."""
+    (r0, r1, c0, c1), _ = grain_window(x_px, y_px, r_px, margin, (np.inf, np.inf))
+    (q0, q1, p0, p1) = window
+    return max(q0 - r0, 0), max(r1 - q1, 0), max(p0 - c0, 0), max(c1 - p1, 0)
 
 
 def _contact_widening(photometry: Photometry, opts: SolveOptions, r_px: float) -> float:
@@ -393,7 +412,7 @@ def _fewest_pixels(opts: SolveOptions, k: int, frictionless: bool,
 
 
 def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep_model,
-             photometry, level_prior, rough=True) -> GrainFitting:
+             photometry, level_prior, rough=True, pad=(0, 0, 0, 0)) -> GrainFitting:
     """The full and pixel-centre problems of a solvable grain, and its start levels.
 
     Search and screening run on the pixel-centre model (4× cheaper) on every
@@ -438,7 +457,7 @@ def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep
     start_levels = (np.zeros(0) if fixed is not None
                     else np.array([*levels, 0.0, 0.0][: full.n_levels]))
     return GrainFitting(full, rough, levels, start_levels, raw, photometry, beta, r_px, scene,
-                        opts, window, keep_model, patch, cx, cy, sample)
+                        opts, window, keep_model, patch, cx, cy, sample, pad)
 
 
 def _descend(fitting: GrainFitting, starts, ftol: float) -> LMResult:
@@ -543,7 +562,8 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
         shape = problem.model.shape
         model_patch = np.full(shape[0] * shape[1], np.nan)
         model_patch[problem.model.sample_idx] = recorded
-        model_patch = model_patch.reshape(shape)
+        top, bottom, left, right = fitting.pad
+        model_patch = model_patch.reshape(shape)[top:shape[0] - bottom, left:shape[1] - right]
     return GrainFit(
         f_n=np.array(f_n, dtype=float), f_t=np.array(f_t, dtype=float),
         f_n_err=np.array(f_n_err), f_t_err=np.array(f_t_err),
