@@ -61,6 +61,8 @@ NEIGHBOUR_RANK = 3  # a jammed grain touches at least this many neighbours
 REGION = 0.3  # side of the evidence square, fraction of the grain's radius
 RIM_EXCLUDE_PX = 1.5  # the square starts this far inside the rim (the disk outline)
 GAP_SIGMA_FLOOR_PX = 0.02  # the spread is at least this (sub-pixel precision of a rim fit)
+CLIPPED_SHARE = 0.02  # gap pixels at black or full scale beyond this share: the noise is censored
+ONE_SIGMA_LOW = 0.15866  # Φ(−1): a normal's share below μ − σ
 GAP_RING = 0.25  # noise is judged in the gaps up to this fraction of the smallest radius out
 IQR_TO_SIGMA = 1.349  # interquartile range of a normal distribution per unit σ
 DISK_RINGS = 8  # a grain's levels are sampled on this many rings (about 200 points)
@@ -87,7 +89,8 @@ def _gap_mask(shape, x, y, r) -> np.ndarray:
     return (_disk_mask(shape, x, y, r, 2.0) == 0) & (_disk_mask(shape, x, y, r, 2.0 + ring) == 1)
 
 
-def background_noise(image: np.ndarray, x, y, r, *, gaps=None, floor=None) -> float:
+def background_noise(image: np.ndarray, x, y, r, *, gaps=None, floor=None,
+                     censored: bool = False) -> float:
     """Noise σ (full-scale fraction) of the image in the gaps between the grains.
 
     Robust (MAD) spread of pixel-to-pixel differences over √2, at least the
@@ -97,6 +100,9 @@ def background_noise(image: np.ndarray, x, y, r, *, gaps=None, floor=None) -> fl
     What lies farther out (a black border, the room beside the packing) is left out.
     Falls back to the whole image where the gaps hold under 100 pixel pairs. ``gaps``:
     that mask, ``floor``: the quantisation noise, where the caller has them already.
+    ``censored``: at least the noise that the clipped gap pixels hide
+    (:func:`censored_noise`: what a fit's residual meets in the lit pixels, where the
+    camera does not clip).
     """
     floor = quantisation_noise(image) if floor is None else floor
     image = as_float_image(image)
@@ -104,8 +110,29 @@ def background_noise(image: np.ndarray, x, y, r, *, gaps=None, floor=None) -> fl
     pairs = free[:, 1:] & free[:, :-1]
     diff = np.diff(image, axis=1)[pairs]
     if diff.size < 100:
-        diff = np.diff(image, axis=1).ravel()
-    return difference_noise(diff, floor)
+        diff, free = np.diff(image, axis=1).ravel(), np.ones(image.shape, bool)
+    sigma = difference_noise(diff, floor)
+    return max(sigma, censored_noise(image[free])) if censored else sigma
+
+
+def censored_noise(values: np.ndarray) -> float:
+    """Noise σ of pixel values of which a share is clipped at black or full scale (0 if
+    under :data:`CLIPPED_SHARE` or over half of them are).
+
+    Where the noise reaches the background level (a dark field's gaps at σ ≈ its
+    background), the camera clips a share of the pixels at 0 and the neighbour
+    differences shrink with them (at σ = 2× the background by 30 %). The side of the
+    distribution the clip does not reach still shows σ: the distance from the median to
+    the 84.13th (clipped at black) or 15.87th (clipped at full scale) percentile.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    if v.size < 100:
+        return 0.0
+    low, high = float(np.mean(v <= 0.0)), float(np.mean(v >= 1.0))
+    if max(low, high) < CLIPPED_SHARE or max(low, high) >= 0.5:
+        return 0.0
+    q16, q50, q84 = np.percentile(v, (100 * ONE_SIGMA_LOW, 50.0, 100 * (1 - ONE_SIGMA_LOW)))
+    return float(q84 - q50 if low >= high else q50 - q16)
 
 
 def nearest_gaps(a, b, gap, n, rank=NEIGHBOUR_RANK) -> np.ndarray:

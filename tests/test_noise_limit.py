@@ -17,7 +17,8 @@ from photoforce import photoelastic as pe
 from photoforce import solve, synth
 from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
-from photoforce.contacts import background_noise
+from photoforce.contacts import background_noise, censored_noise
+from photoforce.imaging import difference_noise, quantisation_noise
 from photoforce.solve.calibrate import misfit_cap, misfit_limit, noise_misfit
 from photoforce.tables import WALL
 
@@ -57,7 +58,8 @@ def test_right_fits_pass_and_a_wrong_fit_is_flagged_at_every_noise(sigma):
     limit = misfit_limit([right], opts, noise=noise)
     assert right.misfit <= limit  # ... and passes, whatever the noise
     assert wrong.misfit > limit  # the wrong one is flagged
-    assert limit <= misfit_cap(opts.misfit_max, noise)
+    spread = np.sqrt(1 + 3 * np.sqrt(2 / right.n_pixels))  # the noise's chance spread
+    assert limit <= misfit_cap(opts.misfit_max, noise * spread)
 
 
 def test_the_cap_is_misfit_max_beyond_the_noise():
@@ -67,3 +69,46 @@ def test_the_cap_is_misfit_max_beyond_the_noise():
     assert misfit_cap(0.25, 0.4) == pytest.approx(np.hypot(0.25, 0.4))
     assert noise_misfit([], 0.05) == 0.0
 
+
+
+def test_the_limit_is_a_multiple_of_the_model_error_beyond_the_noise():
+    """On a noisy frame the right fits leave the noise: a misfit of twice the noise is a
+    wrong branch and is flagged (the multiple of the whole misfit let it pass, 3 × 0.09);
+    the noise's own chance spread over a grain's pixels is allowed; noise-free, the limit
+    is the multiple of the misfit as before."""
+    opts = solve.solve_options(SCENE)
+
+    def fit(misfit, n_pixels=2000):
+        one = np.ones(1)
+        return solve.GrainFit(one, one, one, one, residual=0.9 * misfit, misfit=misfit,
+                              converged=True, gain=0.9, theta=np.ones(2), n_pixels=n_pixels)
+
+    noise = 0.09
+    rng = np.random.default_rng(0)
+    right = [fit(noise * np.sqrt(rng.chisquare(2000) / 2000)) for _ in range(40)]
+    limit = misfit_limit(right, opts, noise=noise)
+    assert all(f.misfit <= limit for f in right)
+    assert limit < 1.1 * noise < 2 * noise  # twice the noise: flagged
+    assert limit == pytest.approx(np.hypot(opts.misfit_floor, noise * np.sqrt(
+        1 + 3 * np.sqrt(2 / 2000))), rel=1e-9)
+    model_error = [fit(np.hypot(noise, 0.03))] * 5  # a model error of 0.03 beyond the noise
+    assert misfit_limit(model_error, opts, noise=noise) == pytest.approx(
+        np.hypot(3 * 0.03, noise * np.sqrt(1 + 3 * np.sqrt(2 / 2000))), rel=1e-6)
+    assert misfit_limit([fit(0.03)] * 5, opts) == pytest.approx(3 * 0.03)
+
+
+@pytest.mark.parametrize("sigma", [0.04, 0.08, 0.12])
+def test_noise_of_a_dark_background_that_the_camera_clips(sigma):
+    """A dark field's gaps at background 0.04 and read noise σ up to 3× that: a share of the
+    pixels is clipped at black, the neighbour differences shrink with them (the solver's
+    limit then fell below the right fits' misfits); the unclipped side still shows σ."""
+    rng = np.random.default_rng(int(sigma * 100))
+    light = 0.04 + rng.normal(0.0, sigma, (200, 200))
+    image = np.rint(np.clip(light, 0.0, 1.0) * 255).astype(np.uint8)
+    values = image / 255.0
+    differences = difference_noise(np.diff(values, axis=1), quantisation_noise(image))
+    censored = censored_noise(values)
+    assert censored == pytest.approx(sigma, rel=0.05)  # the unclipped side shows σ ...
+    assert differences < 0.95 * censored  # ... the clip hides some from the differences
+    unclipped = np.rint(np.clip(0.5 + rng.normal(0.0, sigma, (200, 200)), 0, 1) * 255) / 255
+    assert censored_noise(unclipped) == 0.0  # nothing clipped: the differences say it

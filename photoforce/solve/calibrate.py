@@ -26,6 +26,7 @@ MIN_CALIBRATION_GRAINS = 4  # but at least four: their medians must not rest on 
 G2_INNER_FRACTION = 0.7  # grains ranked by G² on the inner 0.7 r: the rim's shading left out
 MIN_RADIUS_GRAINS = 3  # fewer well-fitted calibration grains: no radius offset is fitted
 RADIUS_MISFIT_SLACK = 2.0  # a radius bias alone can lift a misfit past `misfit`: accept twice that
+NOISE_SPREAD = 3.0  # × √(2/n): a right fit's noise-only misfit² may exceed the noise² by 3 σ
 RADIUS_GRID = (-1.0, -0.5, 0.0, 0.5, 1.0)  # first offsets tried (× radius_range)
 RADIUS_EXTEND = (0.5, 1.0)  # steps past the grid's end (× radius_range) when its lowest is there
 RADIUS_EXTENSIONS = 2  # at most this many such extensions
@@ -166,17 +167,26 @@ def misfit_cap(misfit: float, noise: float = 0.0) -> float:
 def misfit_limit(fits: list[GrainFit], opts: SolveOptions, noise: float = 0.0) -> float:
     """RMS misfit (× gain) above which a fit in this frame is poor.
 
-    ``misfit_noise`` times the median misfit of the frame's converged fits (the image
-    noise and model error; the median is not moved by a minority of wrong branches), at
-    least ``misfit_floor`` and at most ``misfit_max`` beyond the image's pixel noise
-    ``noise`` (× gain, :func:`noise_misfit`; :func:`misfit_cap`); without such fits
-    ``misfit`` beyond that noise (see :class:`~photoforce.solve.options.SolveOptions`).
+    A limit on the model error beyond the image's pixel noise ``noise`` (× gain,
+    :func:`noise_misfit`; :func:`misfit_cap`): ``misfit_noise`` times the median model
+    error √(misfit² − noise²) of the frame's converged fits (the median is not moved by
+    a minority of wrong branches), at least ``misfit_floor`` and at most ``misfit_max``;
+    without such fits ``misfit`` (see :class:`~photoforce.solve.options.SolveOptions`).
+    The multiple is of the model error, not of the misfit: on a noisy frame a misfit of
+    twice the noise is a wrong branch, though it is less than ``misfit_noise`` times the
+    misfit of a right fit. Noise-free (``noise`` 0) the two are one. The noise's own
+    share is allowed its chance spread over a grain's n fitted pixels (median n): the
+    mean square of n noise values scatters by √(2/n), :data:`NOISE_SPREAD` times that.
     """
-    seen = [f.misfit for f in fits if f.theta is not None and f.converged]
-    if not seen:
+    converged = [f for f in fits if f.theta is not None and f.converged]
+    if not converged:
         return misfit_cap(opts.misfit, noise)
-    return float(np.clip(opts.misfit_noise * np.median(seen), opts.misfit_floor,
-                         misfit_cap(opts.misfit_max, noise)))
+    seen = np.array([f.misfit for f in converged])
+    error = np.sqrt(np.maximum(seen**2 - noise**2, 0.0))
+    pixels = float(np.median([max(f.n_pixels, 1) for f in converged]))
+    spread = np.sqrt(1.0 + NOISE_SPREAD * np.sqrt(2.0 / pixels))  # noise² of n pixels: χ²_n/n
+    return misfit_cap(float(np.clip(opts.misfit_noise * np.median(error), opts.misfit_floor,
+                                    opts.misfit_max)), noise * spread)
 
 
 def mark_poor(fit: GrainFit) -> GrainFit:
