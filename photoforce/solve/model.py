@@ -141,12 +141,13 @@ def sample_mask(shape, cx, cy, r, beta, opts: SolveOptions, excluded=None, *,
         Bool (H, W); the stride grows until at most ``max_pixels`` are left.
     """
     h, w = shape
-    rows, cols = np.mgrid[0:h, 0:w]
-    mask = np.hypot(rows - cy, cols - cx) < r - (opts.rim_px + widen_px)
+    rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]  # broadcast: no (H, W) grids
+    inner = max(r - (opts.rim_px + widen_px), 0.0)
+    mask = (rows - cy) ** 2 + (cols - cx) ** 2 < inner**2
     radius = max(opts.contact_px + widen_px, opts.contact_frac * r)
     for bk in np.atleast_1d(beta):
         px, py = cx + r * np.cos(bk), cy + r * np.sin(bk)
-        mask &= np.hypot(rows - py, cols - px) > radius
+        mask &= (rows - py) ** 2 + (cols - px) ** 2 > radius**2
     if excluded is not None:
         mask &= ~excluded
     if every_pixel:
@@ -204,9 +205,9 @@ class GrainModel:
         self.outside = pe.outside_light(scene.polariscope)
         width = blur_half_width(self.blur_px)
         h, w = shape
-        rows, cols = np.mgrid[0:h, 0:w]
+        rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
         # pixels whose centre is within half a pixel of the rim: some sub-sample may be inside
-        touched = np.hypot(rows - cy, cols - cx) < r_px + 0.5
+        touched = (rows - cy) ** 2 + (cols - cx) ** 2 < (r_px + 0.5) ** 2
         if width:
             kernel = np.ones((2 * width + 1, 2 * width + 1), np.uint8)
             support = cv2.dilate(sample.astype(np.uint8), kernel).astype(bool) & touched
@@ -240,18 +241,22 @@ class GrainModel:
             poly = residual_basis(sx[inside] / r_px, sy[inside] / r_px)
             zero = np.zeros_like(poly)
             a, b = np.hstack((a, poly, zero)), np.hstack((b, zero, poly))
-        self.a, self.b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+        # [A; B] stacked once; A and B are its halves (contiguous views, no copies)
+        self._ab = np.vstack((a, b))
+        self.a, self.b = self._ab[: a.shape[0]], self._ab[a.shape[0]:]
         n_in = owner.size
-        self.average = sp.csr_matrix(
-            (np.full(n_in, 1.0 / oversample**2), (owner, np.arange(n_in))), shape=(lr.size, n_in)
-        )
-        self.fraction = np.asarray(self.average.sum(axis=1)).ravel()
+        weight = 1.0 / oversample**2
+        count = np.bincount(owner, minlength=lr.size)
+        # owner is sorted (samples in pixel order): the CSR arrays directly, no COO sort
+        indptr = np.concatenate(([0], np.cumsum(count)))
+        self.average = sp.csr_matrix((np.full(n_in, weight), np.arange(n_in), indptr),
+                                     shape=(lr.size, n_in))
+        self.fraction = count * weight
         # Jacobian at the pixels = [avg·diag(w_a) | avg·diag(w_b)] @ [A; B]: one sparse
         # product whose values are refilled at each evaluation; in CSC each column (a
         # sub-pixel sample) holds one entry, so its data are w_a then w_b in order.
-        self._ab = np.ascontiguousarray(np.vstack((self.a, self.b)))
-        self._avg_ab = sp.hstack((self.average, self.average), format="csc")
-        self._avg_ab.sort_indices()
+        self._avg_ab = sp.csc_matrix((np.full(2 * n_in, weight), np.concatenate((owner, owner)),
+                                      np.arange(2 * n_in + 1)), shape=(lr.size, 2 * n_in))
 
     @property
     def n_basis(self) -> int:
