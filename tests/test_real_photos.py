@@ -70,7 +70,10 @@ def test_crop_and_full_frame_give_the_same_forces(shared_data):
                         load_scene(SCENES / "pegs_step09.toml"), executor="serial")
     full = reduce_frame(shared_data / "real" / "pegs2_step09-0001_full.tif",
                         load_scene(SCENES / "pegs2_full.toml"), executor="serial")
-    assert crop.grains.attrs["photometry"] == pytest.approx(full.grains.attrs["photometry"])
+    terms = {name: dict(result.grains.attrs["photometry"]) for name, result in
+             (("crop", crop), ("full", full))}
+    assert terms["crop"].pop("terms") == terms["full"].pop("terms")
+    assert terms["crop"] == pytest.approx(terms["full"])
     assert (crop.grains.flag == full.grains.flag).all()
     assert crop.summary()["solved_share"] >= 0.9
     keys = ["i", "j", "wall"]
