@@ -275,6 +275,18 @@ def test_simulation_config_writes_tables_and_summary(tmp_path):
     assert not list((tmp_path / "out").glob(".*part"))
 
 
+def test_simulation_config_runs_the_papers_shear_protocol(tmp_path):
+    """``shear_to_stress_ratio``: quasi-static pure shear at the jamming pressure until
+    τ/γ reaches the ratio (the paper's sheared states, τ/γ ≈ 0.3)."""
+    path = tmp_path / "sim.toml"
+    path.write_text("[simulation]\nn = 48\npressure = 1e-3\nfriction = 0.5\nwalls = true\n"
+                    "seed = 2\nshear_to_stress_ratio = 0.3\nshear_step = 2e-4\n")
+    summary = json.loads(pk.run_simulation_config(path, tmp_path / "out")[2].read_text())
+    assert 0.3 <= summary["tau"] / summary["gamma"] < 0.45
+    assert summary["strain"] > 0 and summary["pressure"] == pytest.approx(1e-3, rel=0.05)
+    assert summary["simulation"]["shear_ratio"] == 0.3
+
+
 @pytest.mark.parametrize("text, message", [
     ("[simulation]\nn = -3\npressure = 1e-3\n", "simulation.n must be an integer >= 2"),
     ("[simulation]\nn = 30\npressure = 0\n", "simulation.pressure must be > 0"),
@@ -284,6 +296,12 @@ def test_simulation_config_writes_tables_and_summary(tmp_path):
     ("[simulation]\nn = 30\npressure = 1e-3\n[minimiser]\ninitial_fraction = 0.99\n",
      "impossible packing fraction"),
     ("[simulaton]\nn = 30\n", r"\[simulaton\] is not a known table"),
+    ("[simulation]\nn = 30\npressure = 1e-3\nshear_to_stress_ratio = 1.5\n",
+     r"simulation.shear_to_stress_ratio must be in \(0, 1\)"),
+    ("[simulation]\nn = 30\npressure = 1e-3\nshear_step = 1e-4\n",
+     "simulation.shear_step needs shear_to_stress_ratio"),
+    ("[simulation]\nn = 30\npressure = 1e-3\nshear_strain = 1e-4\n"
+     "shear_to_stress_ratio = 0.3\n", "two shear protocols"),
 ])
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     path = tmp_path / "bad.toml"

@@ -14,16 +14,22 @@ from photoforce.packing.protocols import (
     MAX_STRAIN,
     PAPER_LARGE_FRACTION,
     PAPER_SIZE_RATIO,
+    SHEAR_GIVE_UP,
+    SHEAR_STEP,
     jammed_packing,
     shear_packing,
+    shear_to_stress_ratio,
 )
 from photoforce.packing.result import PackingError
 
 UNITS = "length: small diameter; force: k x small diameter; pressure: Gamma/A in k"
 
 
-def _read_simulation_config(path: Path) -> tuple[dict, dict, float]:
-    """The keywords of ``jammed_packing``, the minimiser options and the shear strain.
+def _read_simulation_config(path: Path) -> tuple[dict, dict, dict]:
+    """The keywords of ``jammed_packing``, the minimiser options and the shear after
+    jamming: {"strain": ε} (constant area), {"ratio": τ/γ, "step": ε} (the paper's
+    protocol, :func:`~photoforce.packing.protocols.shear_to_stress_ratio` at the
+    jamming pressure) or {} (none).
 
     Raises
     ------
@@ -57,7 +63,20 @@ def _read_simulation_config(path: Path) -> tuple[dict, dict, float]:
     strain = s.get("shear_strain", float, 0.0)
     if not abs(strain) < MAX_STRAIN:
         raise s.fail("shear_strain", f"must have |value| < {MAX_STRAIN:g}, got {strain!r}")
+    ratio = s.get("shear_to_stress_ratio", float, None)
+    step = s.get("shear_step", float, None)
     s.no_unknown()
+    if ratio is not None and strain:
+        raise s.fail("shear_to_stress_ratio", "and shear_strain are two shear protocols: "
+                     "give one")
+    if step is not None and ratio is None:
+        raise s.fail("shear_step", "needs shear_to_stress_ratio")
+    if ratio is not None and not 0 < ratio < 1:
+        raise s.fail("shear_to_stress_ratio", f"must be in (0, 1), got {ratio!r}")
+    if step is not None and not 0 < step <= SHEAR_GIVE_UP:
+        raise s.fail("shear_step", f"must be in (0, {SHEAR_GIVE_UP:g}], got {step!r}")
+    shear = ({"ratio": ratio, "step": SHEAR_STEP if step is None else step} if ratio is not None
+             else {"strain": strain} if strain else {})
     m = TableReader(doc.get("minimiser", {}), "minimiser", source)
     options = {}
     for key, kind in MinimiserOptions.__annotations__.items():
@@ -69,7 +88,7 @@ def _read_simulation_config(path: Path) -> tuple[dict, dict, float]:
         MinimiserOptions.from_keywords(options)
     except PackingError as exc:
         raise ConfigError(f"{source}: [minimiser] {exc}") from None
-    return kwargs, options, strain
+    return kwargs, options, shear
 
 
 def run_simulation_config(path: str | Path, out_dir: str | Path) -> list[Path]:
@@ -85,7 +104,9 @@ def run_simulation_config(path: str | Path, out_dir: str | Path) -> list[Path]:
         friction = 0.0        # μ; tangential springs only when > 0
         walls = false         # true: four walls (biax) instead of a periodic cell
         seed = 0
-        shear_strain = 0.0    # optional pure shear ε after jamming
+        shear_strain = 0.0    # optional pure shear ε after jamming (constant area), or
+        shear_to_stress_ratio = 0.3  # the paper's protocol: quasi-static pure shear at the
+        shear_step = 1e-4     # jamming pressure in steps of ε until τ/γ reaches the ratio
 
         [minimiser]           # optional; fields of photoforce.packing.engine.MinimiserOptions
         max_steps = 2000000
@@ -112,14 +133,17 @@ def run_simulation_config(path: str | Path, out_dir: str | Path) -> list[Path]:
         A relaxation that failed.
     """
     path = Path(path)
-    kwargs, options, strain = _read_simulation_config(path)
+    kwargs, options, shear = _read_simulation_config(path)
     packing = jammed_packing(**kwargs, **options)
-    if strain:
-        packing = shear_packing(packing, strain, **options)
+    if "strain" in shear:
+        packing = shear_packing(packing, shear["strain"], **options)
+    elif "ratio" in shear:
+        packing = shear_to_stress_ratio(packing, shear["ratio"], step=shear["step"],
+                                        pressure=kwargs["pressure"], **options)
     out_dir = Path(out_dir)
     summary = {
         "config": str(path),
-        "simulation": {**kwargs, "shear_strain": strain},
+        "simulation": {**kwargs, **{f"shear_{k}": v for k, v in shear.items()}},
         "minimiser": options,
         "units": UNITS,
         "box": list(packing.box),
