@@ -88,9 +88,13 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from photoforce.packing import run_simulation_config
+    from photoforce.errors import InputError
+    from photoforce.packing import PackingError, run_simulation_config
 
-    paths = run_simulation_config(args.config, args.out)
+    try:
+        paths = run_simulation_config(args.config, args.out)
+    except PackingError as exc:  # a relaxation or shear that failed: one line, the file named
+        raise InputError(f"{args.config}: {exc}") from None
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 

@@ -29,6 +29,18 @@ def test_missing_scene_is_one_line_error(tmp_path, capsys):
     assert err == f"photoforce run: {tmp_path / 'scene.toml'}: config file not found"
 
 
+def test_a_shear_that_cannot_reach_its_ratio_is_one_line_error(tmp_path, capsys):
+    """A protocol that fails in the simulation (τ/γ short of the target by the give-up
+    strain) names the config and says why; no traceback (PackingError escaped before)."""
+    config = tmp_path / "sim.toml"
+    config.write_text("[simulation]\nn = 30\npressure = 1e-3\nwalls = true\n"
+                      "shear_to_stress_ratio = 0.95\nshear_step = 0.05\n")
+    assert main(["simulate", str(config), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"photoforce simulate: {config}: τ/γ reached only ")
+    assert "< 0.95" in err and "\n" not in err
+
+
 def test_bad_simulation_config_is_one_line_error(tmp_path, capsys):
     config = tmp_path / "sim.toml"
     config.write_text("[simulation]\nn = 10\npressure = -1.0\n")
