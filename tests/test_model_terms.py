@@ -267,3 +267,28 @@ def test_a_linear_camera_frame_whose_calibration_grains_start_on_wrong_branches_
     loaded = errors[errors["load"] > 0.1]
     assert loaded["solved"].mean() > 0.95
     assert loaded["error"].median() < 0.01
+
+
+def test_the_shared_terms_fit_stops_after_two_trials_that_raise_the_misfit():
+    """Each Gauss–Newton trial refits every calibration grain; where the misfit is not near
+    its quadratic model (every trial worse) the fit gives up after GN_REJECTS trials and
+    keeps the model it had, instead of spending all GN_ROUNDS refits (fail fast)."""
+    from photoforce.solve import terms
+    from photoforce.solve.job import FrameModel
+
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, size_classes=(SizeClass("s", 30),))
+    model = FrameModel((0.9, 0.04), 0.0, Photometry())
+    start = terms.Tally.of([terms.Evidence(1000, 10.0, np.array([-5.0]), np.array([[1.0]]), {})],
+                           ["blur"], ())
+    refits = []
+
+    def refit(trial, fits):
+        refits.append(trial.photometry.blur(scene))
+        return fits
+
+    def gather(trial, fits, shared, grain_terms):  # every trial misfits more than the start
+        return [terms.Evidence(1000, 12.0, np.array([-5.0]), np.array([[1.0]]), {})]
+
+    out, _ = terms.fit_shared(refit, gather, model, ["fit"], ["blur"], 30.0, scene, start)
+    assert len(refits) == terms.GN_REJECTS < terms.GN_ROUNDS
+    assert out is model  # nothing accepted: the model it had

@@ -46,6 +46,7 @@ MAX_BANDWIDTH = 0.3  # a white-light source: Δλ/λ ≈ 0.3
 MAX_BLUR_FRACTION = 0.25  # a blur σ beyond a quarter of the radius leaves no fringes
 GN_ROUNDS = 4  # Gauss–Newton steps of the shared terms at most
 GN_DAMPING = 1e-2  # first damping (× the diagonal) after a step that did not lower the misfit
+GN_REJECTS = 2  # trials in a row that raise the misfit: the shared terms' fit stops
 GN_SETTLED = 0.05  # steps below this share of every term's finite-difference step: settled
 SELECTION_ROUNDS = 3  # screen, fit, screen what is left: at most three times
 STRONG_EVIDENCE = 6.0  # ΔBIC a term must win by: "strong" (Kass & Raftery, JASA 90, 773, 1995)
@@ -302,12 +303,17 @@ def fit_shared(refit: Refit, gather: Gather, model: FrameModel, fits: list, term
     """The shared ``terms`` fitted jointly: damped Gauss–Newton steps checked by refits.
 
     ``tally``: the evidence of ``terms`` at ``model``. Returns the model and the
-    calibration fits under it.
+    calibration fits under it. After :data:`GN_REJECTS` trials in a row that raise the
+    misfit (the Gauss–Newton step, then a damped one) the fit stops: each trial refits
+    every calibration grain, and a frame the terms do not describe must fail fast (a lab
+    photo's one 437-px disk spent 28 of its 36 s in four rejected trials).
     """
     lo, hi = np.array([bounds(t, r_px) for t in terms]).T
     steps = np.array([STEPS[t] for t in terms])
-    damping = 0.0
+    damping, rejected = 0.0, 0
     for _ in range(GN_ROUNDS):
+        if rejected == GN_REJECTS:  # the linearisation does not hold here: no more refits
+            break
         ph = model.photometry
         now = np.array([variable(ph, t, scene) for t in terms])
         curve = tally.curvature + damping * np.diag(np.diag(tally.curvature))
@@ -321,9 +327,9 @@ def fit_shared(refit: Refit, gather: Gather, model: FrameModel, fits: list, term
         trial_fits = refit(trial, fits)
         trial_tally = Tally.of(gather(trial, trial_fits, tuple(terms), ()), terms, ())
         if trial_tally.lower_than(tally):
-            model, fits, tally, damping = trial, trial_fits, trial_tally, 0.0
+            model, fits, tally, damping, rejected = trial, trial_fits, trial_tally, 0.0, 0
         else:
-            damping = max(10 * damping, GN_DAMPING)
+            damping, rejected = max(10 * damping, GN_DAMPING), rejected + 1
     return model, fits
 
 
