@@ -237,7 +237,9 @@ def reduce_frame(
     grains, whole = timed("stress", stress.measured_stress, grains, contacts)
     noise = contact_stage.background_noise(frame.fringe, grains["x_px"], grains["y_px"],
                                            grains["r_px"])
-    grains["residual_over_noise"] = grains["residual"] / noise if noise > 0 else np.nan
+    # a fit on block averages meets the noise of a block: σ over the block side
+    grains["residual_over_noise"] = (grains["residual"] * grains["binning"] / noise
+                                     if noise > 0 else np.nan)
     return FrameResult(name=frame.name, scene=scene, grains=grains, contacts=contacts,
                        stress=whole, walls=walls, frame=frame, noise=noise,
                        stage_seconds=seconds)

@@ -112,8 +112,9 @@ def frame_quality(grains: pd.DataFrame, contacts: pd.DataFrame, noise: float) ->
     mask = grains["solved"].to_numpy(dtype=bool) if "solved" in grains else np.ones(
         len(grains), bool)
     solved = grains[mask]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = solved["residual"].to_numpy(float) / noise
+    blocks = solved["binning"].to_numpy(float) if "binning" in solved else 1.0
+    with np.errstate(invalid="ignore", divide="ignore"):  # a block's noise: σ / its side
+        ratio = solved["residual"].to_numpy(float) * blocks / noise
     ratio = ratio[np.isfinite(ratio)]
     sides = two_sided(contacts)
     balance = own_imbalance(solved, contacts)

@@ -55,9 +55,11 @@ contacts           every grain row; the       candidate contact rows, both direc
                                               share and gap evidence), ``lit_i``,
                                               ``lit_j``, ``g2_i``, ``g2_j``, ``gap_px``
 solve              grains; contact rows with  grain ``solved``, ``flag``, fit
-                   ``valid`` True (the rest   quality and levels, the frame's model
-                   are returned unfitted,     terms (``model_terms``,
-                   ``solved`` False)          ``response_gamma``, ``bandwidth``,
+                   ``valid`` True (the rest   quality and levels (``residual``,
+                   are returned unfitted,     ``misfit`` and ``n_pixels`` per block of
+                   ``solved`` False)          ``binning`` px), the frame's model
+                                              terms (``model_terms``,
+                                              ``response_gamma``, ``bandwidth``,
                                               ``leak``, ``blur_px``,
                                               ``contact_width_px``); contact
                                               ``f_n``, ``f_t`` (NaN when unknown),

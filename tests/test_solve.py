@@ -206,6 +206,36 @@ def test_a_grain_whose_blur_window_the_border_cuts_fits_as_in_a_wider_frame():
     assert r1 == crop.shape[0] and fits[1].model.shape == (r1 - r0, c1 - c0)
 
 
+def test_a_large_blurred_disk_is_fitted_on_block_averages():
+    """A disk of ~125 000 pixels (r = 200 px) under a blurred camera: a stride of 5 would
+    keep max_pixels of them but evaluate the blurred model on the whole disk; the patch
+    is averaged in 5×5 blocks instead (every pixel's light enters) and the forces come
+    out as from the full resolution. The kept model patch is on the window's pixels."""
+    camera = Camera(background=0.0, gain=1.0, blur_px=1.5, photons=None, read_noise=0.0,
+                    bit_depth=16)
+    scene = make_scene(r_px=200.0, blur=camera.blur_px)
+    rng = np.random.default_rng(5)
+    beta, f_n, f_t = balanced_load(rng, 3, 4.0, 200)
+    image, cx, cy = render_grain(beta, f_n, f_t, 200, scene, camera=camera)
+    fit = solve.solve_grain(image, cx, cy, 200, beta, scene, gain=1.0, background=0.0,
+                            keep_model=True)
+    opts = solve.solve_options(scene)
+    assert fit.binning == grain.bin_factor(np.pi * 200**2, opts) == 5
+    assert fit.flag == "" and fit.n_pixels <= opts.max_pixels
+    assert np.max(force_error(fit, f_n, f_t)) < 2e-3
+    r0, r1, c0, c1 = fit.window
+    assert fit.model.shape == (r1 - r0, c1 - c0)
+    patch, b = image[r0:r1, c0:c1], fit.binning
+    h, w = patch.shape[0] // b * b, patch.shape[1] // b * b
+    blocks = patch[:h, :w].reshape(h // b, b, w // b, b).mean(axis=(1, 3))
+    model = fit.model[:h:b, :w:b]  # one value per block, on each of its pixels
+    inside = np.isfinite(model)
+    assert np.isfinite(fit.model[:h, :w]).sum() == inside.sum() * b * b
+    assert np.median(np.abs(model[inside] - blocks[inside])) < 0.005  # aligned with them
+    small = grain.bin_factor(np.pi * 30**2, opts)
+    assert small == 1  # a strided fit of every 2nd pixel or denser stays as it was
+
+
 def test_saturated_pixels_are_left_out_or_the_grain_flagged():
     scene = make_scene()
     rng = np.random.default_rng(3)

@@ -60,6 +60,7 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     g["cond"] = [f.cond for f in fits]
     g["n_contacts"] = [len(r) for r in rows]
     g["n_pixels"] = [f.n_pixels for f in fits]
+    g["binning"] = [f.binning for f in fits]
     g["misfit"] = [f.misfit for f in fits]
     g["i0"] = [f.gain for f in fits]
     g["background"] = [f.background for f in fits]

@@ -146,9 +146,10 @@ def noise_misfit(fits: list[GrainFit], sigma: float, gamma: float = 1.0) -> floa
     -------
     float
         Median over the fitted grains (gain > 0) of :func:`level_noise` at their
-        levels; 0 without any.
+        levels, σ over the block side for a fit on block averages
+        (``GrainFit.binning``); 0 without any.
     """
-    seen = [level_noise(sigma, f.gain, f.background, gamma)
+    seen = [level_noise(sigma / f.binning, f.gain, f.background, gamma)  # a block's noise
             for f in fits if f.theta is not None and np.isfinite(f.gain) and f.gain > 0]
     return float(np.median(seen)) if seen else 0.0
 

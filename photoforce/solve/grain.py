@@ -32,6 +32,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +72,7 @@ GAIN_RANGE_SHARE = 0.5  # a fitted gain is at least this share of the data's ran
 # in which the forces no longer move the model
 RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by this share
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
+BIN_STRIDE = 3  # a disk fitted on every 3rd pixel or sparser is fitted on block averages instead
 NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; finer ones alias
 UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
 # on aliased, blurred fringes: a branch a few fringes off fits about as well (not trusted
@@ -106,7 +108,10 @@ class GrainFit:
         RMS fringe order of the fitted residual birefringence over the disk (0 unless
         the residual term is on).
     n_pixels : int
-        Pixels fitted.
+        Pixels fitted (binned pixels where ``binning`` > 1).
+    binning : int
+        The side (px) of the square blocks the grain's patch was averaged in before the
+        fit (1: none; see :data:`BIN_STRIDE`): ``residual`` and ``misfit`` are per block.
     cost : float
         Σ r² of the fit (pixel and balance rows).
     theta, information, gradient, balance_rows : numpy.ndarray or None
@@ -138,6 +143,7 @@ class GrainFit:
     gain_y: float = 0.0
     residual_fringes: float = 0.0
     n_pixels: int = 0
+    binning: int = 1
     cost: float = np.nan
     theta: np.ndarray | None = None
     params: np.ndarray | None = field(default=None, repr=False)
@@ -171,7 +177,10 @@ class GrainFitting:
     pixels as recorded (before the response is undone); ``patch``, ``cx``, ``cy``,
     ``sample``: the patch as recorded, the disk centre in it (px) and the fitted pixels;
     ``pad``: rows and columns (top, bottom, left, right) of the patch past the image
-    border, outside ``window``.
+    border, outside ``window``; ``binning``: the side (px) of the blocks the patch was
+    averaged in (1: none): ``patch``, ``cx``, ``cy``, ``sample``, ``r_px``, ``scene``
+    (pixel size, blur) and ``opts`` (pixel lengths) are then in blocks, ``photometry``
+    stays in image pixels (:func:`binned_photometry` gives the models').
     """
 
     problem: GrainProblem
@@ -191,6 +200,7 @@ class GrainFitting:
     cy: float
     sample: np.ndarray
     pad: tuple[int, int, int, int] = (0, 0, 0, 0)
+    binning: int = 1
 
     @property
     def polish(self) -> bool:
@@ -213,12 +223,13 @@ class GrainFitting:
         The data follow the response (γ); the priors are left out; ``oversample``: the
         model's sub-pixel samples (default: the fit's).
         """
-        scene = self.scene
+        scene, photometry = self.scene, binned_photometry(photometry, self.binning)
         if photometry.blur_px is not None:
             scene = scene.replace(blur_px=photometry.blur_px)
         model = GrainModel(self.patch.shape, self.cx, self.cy, self.r_px, self.beta, self.sample,
                            scene=scene, oversample=oversample or self.opts.oversample,
-                           frictionless=scene.frictionless, photometry=photometry)
+                           frictionless=scene.frictionless, photometry=photometry,
+                           pixel_scale=self.binning)
         base = self.problem
         return GrainProblem(model, linearise(self.raw, photometry.gamma), base.balance,
                             base.fixed, tilt=base.n_levels == 4)
@@ -335,9 +346,12 @@ def grain_fitting(image, x_px, y_px, r_px, beta, scene: Scene, *, options=None, 
                         photometry)
     if isinstance(prepared, GrainFit):
         return prepared
-    patch, cx, cy, sample, (window, pad) = prepared
+    patch, cx, cy, sample, (window, pad, binning) = prepared
+    if binning > 1:  # the blur named in image pixels: the models take it ÷ binning
+        photometry = photometry.replace(blur_px=scene.blur_px)
+        scene, opts, r_px = _binned_scene(scene, opts, r_px, binning)
     return _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, (gain, background), window,
-                    keep_model, photometry, level_prior, rough, pad)
+                    keep_model, photometry, level_prior, rough, pad, binning)
 
 
 def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge, photometry):
@@ -347,11 +361,13 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     -------
     GrainFit or tuple
         An unsolved fit (no_contacts, edge, one_contact, saturated, too_few_pixels), or
-        (patch, cx, cy, sample, (window, pad)): the patch (fractions of full scale, as
-        recorded; widened past the image border by repeating its last pixels where the
-        border cuts the window but not the disk), the disk centre in it (px), the bool
-        mask of the fitted pixels, the window (r0, r1, c0, c1) in ``image`` and the
-        widening (top, bottom, left, right; px).
+        (patch, cx, cy, sample, (window, pad, binning)): the patch (fractions of full
+        scale, as recorded; widened past the image border by repeating its last pixels
+        where the border cuts the window but not the disk; averaged in blocks of
+        ``binning`` px where the disk would be fitted on every third pixel or sparser,
+        :data:`BIN_STRIDE`), the disk centre in it (px, blocks), the bool mask of the
+        fitted pixels, the window (r0, r1, c0, c1) in ``image`` and the widening (top,
+        bottom, left, right; px).
     """
     margin = blur_half_width(scene.blur_px) + WINDOW_MARGIN_PX
     window, _ = grain_window(x_px, y_px, r_px, margin, image.shape)
@@ -378,11 +394,66 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
         return unsolved(k, "edge", window=window)
     if k == 1:
         return unsolved(k, "one_contact", window=window)
+    binning = bin_factor(n_full, opts)
+    if binning > 1:
+        patch, sat, cx, cy = _bin_patch(patch, sat, cx, cy, binning)
+        scene, opts, r_px = _binned_scene(scene, opts, r_px, binning)
+        widen /= binning
     sample = sample_mask(patch.shape, cx, cy, r_px, beta, opts, excluded=sat, widen_px=widen)
     n_pix = int(sample.sum())
     if n_pix < _fewest_pixels(opts, k, scene.frictionless, photometry):
         return unsolved(k, "too_few_pixels", n_pix, window)
-    return patch, cx, cy, sample, (window, pad)
+    return patch, cx, cy, sample, (window, pad, binning)
+
+
+def bin_factor(n_pixels: int, opts: SolveOptions) -> int:
+    """Block side (px) a disk of ``n_pixels`` fittable pixels is averaged in before its fit:
+    the stride that would keep ``max_pixels`` of them, where that is
+    :data:`BIN_STRIDE` or more, else 1.
+
+    A strided fit of a blurred image still evaluates its model on every pixel the blur
+    reaches from a fitted one — at a stride of 3 or more, the whole disk (a 437 px disk:
+    ~600 000 pixels for 6000 fitted); averaged in blocks of the stride, the disk has
+    about ``max_pixels`` pixels, the model is evaluated on those alone, and every
+    pixel's light enters the fit (the noise per block falls by the block side).
+    """
+    stride = max(opts.stride, int(np.ceil(np.sqrt(n_pixels / max(opts.max_pixels, 1)))))
+    return stride if stride >= BIN_STRIDE else 1
+
+
+def _bin_patch(patch, sat, cx, cy, binning):
+    """The patch and its clipped-pixel mask averaged in ``binning``² blocks from its corner
+    (rows and columns past the last whole block dropped; a block is clipped if any of its
+    pixels is), and the disk centre in blocks (pixel centres at integers in both)."""
+    h, w = patch.shape[0] // binning, patch.shape[1] // binning
+    blocks = patch[: h * binning, : w * binning].reshape(h, binning, w, binning)
+    clipped = sat[: h * binning, : w * binning].reshape(h, binning, w, binning)
+    shift = 0.5 * (binning - 1)
+    return (blocks.mean(axis=(1, 3)), clipped.any(axis=(1, 3)), (cx - shift) / binning,
+            (cy - shift) / binning)
+
+
+def _binned_scene(scene: Scene, opts: SolveOptions, r_px: float, binning: int):
+    """Scene, options and radius in blocks of ``binning`` px: pixel size × binning, blur and
+    the options' pixel lengths ÷ binning (the rim band at least a block: a block across
+    the rim mixes disk and background), the sub-samples per block axis at least half the
+    block side (no farther apart than two image pixels: a block of dense fringes is not
+    rendered by 2 × 2 samples; the model blurs them within the block,
+    :class:`~photoforce.solve.model.GrainModel` ``pixel_scale``)."""
+    scene = scene.replace(meters_per_pixel=scene.meters_per_pixel * binning,
+                          blur_px=scene.blur_px / binning)
+    opts = dataclasses.replace(opts, rim_px=max(opts.rim_px / binning, 1.0),
+                               contact_px=opts.contact_px / binning, stride=1,
+                               oversample=max(opts.oversample, (binning + 1) // 2))
+    return scene, opts, r_px / binning
+
+
+def binned_photometry(photometry: Photometry, binning: int) -> Photometry:
+    """The model terms in blocks of ``binning`` px (blur and contact width ÷ binning)."""
+    if binning == 1:
+        return photometry
+    blur = None if photometry.blur_px is None else photometry.blur_px / binning
+    return photometry.replace(blur_px=blur, contact_px=photometry.contact_px / binning)
 
 
 def _border_pad(x_px, y_px, r_px, margin, window) -> tuple[int, int, int, int]:
@@ -412,14 +483,16 @@ def _fewest_pixels(opts: SolveOptions, k: int, frictionless: bool,
 
 
 def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep_model,
-             photometry, level_prior, rough=True, pad=(0, 0, 0, 0)) -> GrainFitting:
+             photometry, level_prior, rough=True, pad=(0, 0, 0, 0),
+             binning=1) -> GrainFitting:
     """The full and pixel-centre problems of a solvable grain, and its start levels.
 
     Search and screening run on the pixel-centre model (4× cheaper) on every
     ``coarse_stride``-th row and column of the fitted pixels, the polish on the full one.
     """
     frictionless = scene.frictionless
-    build = dict(scene=scene, frictionless=frictionless, photometry=photometry)
+    build = dict(scene=scene, frictionless=frictionless, pixel_scale=binning,
+                 photometry=binned_photometry(photometry, binning))
     model = GrainModel(patch.shape, cx, cy, r_px, beta, sample, oversample=opts.oversample,
                        **build)
     raw = patch.ravel()[model.sample_idx]
@@ -457,7 +530,7 @@ def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep
     start_levels = (np.zeros(0) if fixed is not None
                     else np.array([*levels, 0.0, 0.0][: full.n_levels]))
     return GrainFitting(full, rough, levels, start_levels, raw, photometry, beta, r_px, scene,
-                        opts, window, keep_model, patch, cx, cy, sample, pad)
+                        opts, window, keep_model, patch, cx, cy, sample, pad, binning)
 
 
 def _descend(fitting: GrainFitting, starts, ftol: float) -> LMResult:
@@ -562,8 +635,16 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
         shape = problem.model.shape
         model_patch = np.full(shape[0] * shape[1], np.nan)
         model_patch[problem.model.sample_idx] = recorded
+        model_patch = model_patch.reshape(shape)
+        if fitting.binning > 1:  # each block's value on its pixels, in the window's pixels
+            s = fitting.binning
+            r0, r1, c0, c1 = fitting.window
+            full = np.full((r1 - r0 + sum(fitting.pad[:2]), c1 - c0 + sum(fitting.pad[2:])),
+                           np.nan)
+            full[: shape[0] * s, : shape[1] * s] = np.kron(model_patch, np.ones((s, s)))
+            model_patch, shape = full, full.shape
         top, bottom, left, right = fitting.pad
-        model_patch = model_patch.reshape(shape)[top:shape[0] - bottom, left:shape[1] - right]
+        model_patch = model_patch[top:shape[0] - bottom, left:shape[1] - right]
     return GrainFit(
         f_n=np.array(f_n, dtype=float), f_t=np.array(f_t, dtype=float),
         f_n_err=np.array(f_n_err), f_t_err=np.array(f_t_err),
@@ -571,7 +652,8 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
         converged=bool(run.converged), cond=cond, flag=",".join(flags), gain=float(gain),
         background=float(background), gain_x=float(g_x), gain_y=float(g_y),
         residual_fringes=_residual_fringes(run.p[m:problem.n_basis], fitting.scene),
-        n_pixels=n, cost=float(run.cost), theta=theta.copy(), params=run.p.copy(),
+        n_pixels=n, binning=fitting.binning, cost=float(run.cost), theta=theta.copy(),
+        params=run.p.copy(),
         information=info,
         gradient=grad, balance_rows=bal, model=model_patch, window=fitting.window,
     )

@@ -183,6 +183,11 @@ class GrainModel:
     photometry : Photometry, optional
         Bandwidth, leak, blur, contact width and the residual-birefringence columns
         (:mod:`photoforce.solve.photometry`); default: DESIGN.md §3's model.
+    pixel_scale : int
+        Image pixels per model pixel along each axis (a patch averaged in blocks, with
+        ``scene`` and ``photometry`` in blocks). The blur of such a model, under a
+        block, is folded into each block's sub-samples, spread so that their variance
+        per axis is the block's (1/12) plus σ²; :meth:`blur_slope` is per image px².
 
     Notes
     -----
@@ -194,15 +199,24 @@ class GrainModel:
     """
 
     def __init__(self, shape, cx, cy, r_px, beta, sample, *, scene: Scene, oversample: int,
-                 frictionless: bool, photometry: Photometry | None = None):
+                 frictionless: bool, photometry: Photometry | None = None,
+                 pixel_scale: int = 1):
         ph = photometry or Photometry()
         self.shape = shape
+        self.pixel_scale = pixel_scale
         self.oversample = oversample
         self.blur_px = ph.blur(scene)
         self.fringe_value = scene.fringe_value
         self.polariscope = scene.polariscope
         self.bandwidth, self.leak = ph.bandwidth, ph.leak
         self.outside = pe.outside_light(scene.polariscope)
+        spread = 1.0
+        if pixel_scale > 1 and self.blur_px > 0:
+            # a model in blocks: the blur (under a block here) folded into each block's
+            # samples, spread so that their variance is the block's box plus the blur's
+            box = (1.0 - 1.0 / oversample**2) / 12.0  # variance of the samples' offsets
+            spread = float(np.sqrt((1.0 / 12.0 + self.blur_px**2) / box)) if box > 0 else 1.0
+            self.blur_px = 0.0
         width = blur_half_width(self.blur_px)
         h, w = shape
         rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
@@ -215,7 +229,7 @@ class GrainModel:
             support = sample
         self.sample_idx = np.flatnonzero(sample)
         light_idx = np.flatnonzero(support)
-        off = (np.arange(oversample) + 0.5) / oversample - 0.5
+        off = ((np.arange(oversample) + 0.5) / oversample - 0.5) * spread
         lr, lc = np.divmod(light_idx, w)
         # The blur runs on the support's bounding box plus the kernel's width of zeros.
         sr, sc = np.divmod(self.sample_idx, w)
@@ -274,15 +288,16 @@ class GrainModel:
         return out[self._sample]
 
     def blur_slope(self, q: np.ndarray) -> np.ndarray:
-        """∂(light at the fitted pixels)/∂(σ²) (1/px²) of a blurred model: by the heat
-        equation, ½ ∇² of the blurred light (five-point Laplacian)."""
+        """∂(light at the fitted pixels)/∂(σ²) (1/px², image pixels) of a blurred model: by
+        the heat equation, ½ ∇² of the blurred light (five-point Laplacian), over
+        :attr:`pixel_scale`² for a model in blocks."""
         pixels = self.average @ self._partials(self.a @ q, self.b @ q, False)[0]
         h, w = self._crop
         patch = np.zeros(h * w)
         patch[self._light] = pixels - self.outside * self.fraction
         image = gaussian_blur(patch.reshape(h, w), self.blur_px)
         laplace = cv2.Laplacian(image, cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REFLECT)
-        return 0.5 * laplace.ravel()[self._sample]
+        return 0.5 * laplace.ravel()[self._sample] / self.pixel_scale**2
 
     def _partials(self, a, b, derivatives=True):
         return pe.intensity_partials(a, b, self.fringe_value, self.polariscope, self.bandwidth,
