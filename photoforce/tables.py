@@ -87,7 +87,8 @@ Status columns:
   ``one_contact``, ``edge``, ``saturated``, ``too_few_pixels``), untrusted
   (``poor_fit``; with ``unresolved``: the fitted fringes are finer than the
   pixels, over 0.5 fringe/px, on most of the disk, where a branch a few fringes
-  off fits about as well as the right one), or solved with a caution
+  off fits about as well as the right one; with ``unbalanced``: the fit's own
+  loads leave a net force and torque over half their sum), or solved with a caution
   (``not_converged``, ``ill_conditioned``).
 - grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain
   is solved (from its own fit or its neighbour's, after reconciliation) and

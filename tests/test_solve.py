@@ -236,6 +236,25 @@ def test_a_large_blurred_disk_is_fitted_on_block_averages():
     assert small == 1  # a strided fit of every 2nd pixel or denser stays as it was
 
 
+def test_a_fit_that_leaves_its_load_unbalanced_is_flagged_whatever_its_misfit():
+    """Fringes that no balanced load makes (one of two opposite contacts loaded): under a
+    limit lenient enough to pass the misfit (a frame whose model is poor everywhere,
+    e.g. a lone lab disk, gets misfit_max), the fit's own net force, over half its load,
+    flags it ``poor_fit,unbalanced``; a balanced load on the same disk is not."""
+    scene = make_scene()
+    f = pe.force_from_fringes(2.0, 60 * MPP, FS)
+    beta = np.array([-np.pi / 2, np.pi / 2])
+    lenient = solve.solve_options(scene, misfit=1.0)
+    one_sided, cx, cy = render_grain(beta, [f, 0.0], [0, 0], 30, scene)
+    fit = solve.solve_grain(one_sided, cx, cy, 30, beta, scene, options=lenient, gain=1.0,
+                            background=0.0)
+    assert fit.misfit < lenient.misfit and "unbalanced" in fit.flag and not fit.solved
+    balanced, cx, cy = render_grain(beta, [f, f], [0, 0], 30, scene)
+    fit = solve.solve_grain(balanced, cx, cy, 30, beta, scene, options=lenient, gain=1.0,
+                            background=0.0)
+    assert fit.flag == "" and np.allclose(fit.f_n, f, rtol=1e-4)
+
+
 def test_saturated_pixels_are_left_out_or_the_grain_flagged():
     scene = make_scene()
     rng = np.random.default_rng(3)

@@ -491,7 +491,8 @@ def solve_frame(
         Columns added: solved, flag ("" or comma-separated reasons: no_contacts,
         one_contact, edge, saturated, too_few_pixels — unsolvable; poor_fit — the fit
         does not reproduce the image (RMS residual above ``misfit``·gain, a wrong fringe
-        branch): its forces are kept in f_n_fit but not used; not_converged,
+        branch; with ``unresolved`` or ``unbalanced``, see :mod:`photoforce.tables`): its
+        forces are kept in f_n_fit but not used; not_converged,
         ill_conditioned — solved, use with care), residual (RMS, full-scale
         fractions), converged, cond, n_contacts, n_pixels, i0 and background (levels
         used), net_force (|ΣF| / Σ f_n after reconciliation), radius_offset_px (the

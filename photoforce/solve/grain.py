@@ -72,6 +72,8 @@ GAIN_RANGE_SHARE = 0.5  # a fitted gain is at least this share of the data's ran
 # in which the forces no longer move the model
 RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by this share
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
+MAX_OWN_IMBALANCE = 0.5  # a fit whose loads leave more than half their sum unbalanced is wrong
+BALANCE_MIN_FRINGES = 0.1  # … judged where the loads add up to this many fringes or more
 BIN_STRIDE = 3  # a disk fitted on every 3rd pixel or sparser is fitted on block averages instead
 NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; finer ones alias
 UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
@@ -582,6 +584,19 @@ def _prior_cost(problem: GrainProblem, run: LMResult) -> float:
     return float(r @ r)
 
 
+def own_imbalance(theta: np.ndarray, fitting: GrainFitting) -> float:
+    """|A θ| / Σ f_n of a grain's own fit: the net force (and, frictional, the net torque over
+    R) that its loads leave, over their sum, A the balance rows the grain admits
+    (:func:`~photoforce.solve.start.admitted_balance`); 0 for a load under
+    :data:`BALANCE_MIN_FRINGES` fringes (nothing to weigh)."""
+    frictionless = fitting.scene.frictionless
+    f_n = theta if frictionless else theta[0::2]
+    load = float(np.sum(f_n))
+    if load < BALANCE_MIN_FRINGES * one_fringe_force(fitting.r_px, fitting.scene):
+        return 0.0
+    return float(np.linalg.norm(admitted_balance(fitting.beta, frictionless) @ theta)) / load
+
+
 def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
     """Errors, condition number, flags and the quadratic model of the pixel misfit at the fit."""
     problem, opts = fitting.problem, fitting.opts
@@ -620,10 +635,13 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
     # least limit a frame's noise gives (a branch a few fringes off leaves more)
     unresolved = (unresolved_share(problem, run.p) > UNRESOLVED_SHARE
                   and misfit > opts.misfit_floor)
-    if misfit > opts.misfit or unresolved:
+    unbalanced = own_imbalance(theta, fitting) > MAX_OWN_IMBALANCE
+    if misfit > opts.misfit or unresolved or unbalanced:
         flags.append("poor_fit")
     if unresolved:
         flags.append("unresolved")
+    if unbalanced:
+        flags.append("unbalanced")
     if not run.converged:
         flags.append("not_converged")
     if cond > opts.max_cond:
