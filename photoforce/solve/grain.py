@@ -74,7 +74,10 @@ RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by t
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
 MAX_OWN_IMBALANCE = 0.5  # a fit whose loads leave more than half their sum unbalanced is wrong
 BALANCE_MIN_FRINGES = 0.1  # … judged where the loads add up to this many fringes or more
-BIN_STRIDE = 3  # a disk fitted on every 3rd pixel or sparser is fitted on block averages instead
+BIN_STRIDE = 4  # a disk fitted on every 4th pixel or sparser is fitted on block averages instead
+# (at 3, r ≈ 112 px synthetic disks fitted 2× the misfit of their strided fits: the blocks'
+# 2 × 2 samples err where fringes are a few blocks apart; past 4 the strided fit's blurred
+# model covers the whole disk at ≥ 16× the fitted pixels)
 NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; finer ones alias
 UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
 # on aliased, blurred fringes: a branch a few fringes off fits about as well (not trusted
@@ -366,7 +369,7 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
         (patch, cx, cy, sample, (window, pad, binning)): the patch (fractions of full
         scale, as recorded; widened past the image border by repeating its last pixels
         where the border cuts the window but not the disk; averaged in blocks of
-        ``binning`` px where the disk would be fitted on every third pixel or sparser,
+        ``binning`` px where the disk would be fitted on every fourth pixel or sparser,
         :data:`BIN_STRIDE`), the disk centre in it (px, blocks), the bool mask of the
         fitted pixels, the window (r0, r1, c0, c1) in ``image`` and the widening (top,
         bottom, left, right; px).
@@ -414,7 +417,7 @@ def bin_factor(n_pixels: int, opts: SolveOptions) -> int:
     :data:`BIN_STRIDE` or more, else 1.
 
     A strided fit of a blurred image still evaluates its model on every pixel the blur
-    reaches from a fitted one — at a stride of 3 or more, the whole disk (a 437 px disk:
+    reaches from a fitted one — at such strides, the whole disk (a 437 px disk:
     ~600 000 pixels for 6000 fitted); averaged in blocks of the stride, the disk has
     about ``max_pixels`` pixels, the model is evaluated on those alone, and every
     pixel's light enters the fit (the noise per block falls by the block side).
