@@ -19,7 +19,7 @@ from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
 from photoforce.contacts import background_noise, censored_noise
 from photoforce.imaging import difference_noise, quantisation_noise
-from photoforce.solve.calibrate import misfit_cap, misfit_limit, noise_misfit
+from photoforce.solve.calibrate import first_limit, misfit_cap, misfit_limit, noise_misfit
 from photoforce.tables import WALL
 
 MPP, FS, R = 1e-4, 200.0, 30.0
@@ -112,3 +112,21 @@ def test_noise_of_a_dark_background_that_the_camera_clips(sigma):
     assert differences < 0.95 * censored  # ... the clip hides some from the differences
     unclipped = np.rint(np.clip(0.5 + rng.normal(0.0, sigma, (200, 200)), 0, 1) * 255) / 255
     assert censored_noise(unclipped) == 0.0  # nothing clipped: the differences say it
+
+
+def test_the_first_limit_without_a_converged_calibration_fit_is_misfit_max():
+    """The calibration's limit is an upper bound the main pass lowers to the frame's own;
+    with no converged calibration fit it is ``misfit_max`` beyond the noise (not the strict
+    lone-grain ``misfit``, which then held for the whole frame), else misfit_limit's."""
+    opts = solve.solve_options(SCENE)
+
+    def fit(misfit, converged):
+        one = np.ones(1)
+        return solve.GrainFit(one, one, one, one, residual=0.9 * misfit, misfit=misfit,
+                              converged=converged, gain=0.9, theta=np.ones(2), n_pixels=2000)
+
+    stalled = [fit(0.15, False), fit(0.2, False)]
+    assert first_limit(stalled, opts, noise=0.01) == misfit_cap(opts.misfit_max, 0.01)
+    assert misfit_limit(stalled, opts, noise=0.01) == misfit_cap(opts.misfit, 0.01)
+    settled = [fit(0.03, True), fit(0.2, False)]
+    assert first_limit(settled, opts, 0.01) == misfit_limit(settled, opts, 0.01) < 0.1

@@ -190,6 +190,19 @@ def misfit_limit(fits: list[GrainFit], opts: SolveOptions, noise: float = 0.0) -
                                     opts.misfit_max)), noise * spread)
 
 
+def first_limit(fits: list[GrainFit], opts: SolveOptions, noise: float = 0.0) -> float:
+    """A frame's first poor-fit limit from its calibration fits: :func:`misfit_limit`, an
+    upper bound that the frame's main pass only lowers to its own. Where no calibration
+    fit converged there is no evidence for a bound below ``misfit_max`` beyond the noise,
+    so that is the first limit and the frame's own converged fits set the limit (the
+    strict ``misfit`` there flagged 16 of 17 grains of a lab photo whose two usable
+    calibration fits ended unconverged, where its converged fits put it at ``misfit_max``).
+    """
+    if not any(f.theta is not None and f.converged for f in fits):
+        return misfit_cap(opts.misfit_max, noise)
+    return misfit_limit(fits, opts, noise)
+
+
 def mark_poor(fit: GrainFit) -> GrainFit:
     """The fit flagged ``poor_fit`` (its misfit is above the frame's limit)."""
     if "poor_fit" in fit.flag:

@@ -31,6 +31,7 @@ from photoforce.solve.calibrate import (
     calibrate_levels,
     calibration_count,
     calibration_order,
+    first_limit,
     fit_radius_offset,
     gap_level,
     level_noise,
@@ -259,7 +260,7 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
                          quantisation_noise(bit_depth))
     seeds = {k: (f.f_n, f.f_t) for k, f in zip(cal.order, fits, strict=True) if f.solved}
     # their noise: a first poor-fit limit; rescues that all failed here: none in the frame
-    return _Calibration(model, seeds, misfit_limit(fits, opts, cal.noise(model, fits)),
+    return _Calibration(model, seeds, first_limit(fits, opts, cal.noise(model, fits)),
                         cal.rescued is not False, sigma)
 
 
