@@ -50,6 +50,7 @@ from scipy.spatial import cKDTree
 from photoforce.config import Scene
 from photoforce.imaging import (
     as_float_image,
+    censored_noise,
     difference_noise,
     gradient_squared,
     quantisation_noise,
@@ -61,8 +62,6 @@ NEIGHBOUR_RANK = 3  # a jammed grain touches at least this many neighbours
 REGION = 0.3  # side of the evidence square, fraction of the grain's radius
 RIM_EXCLUDE_PX = 1.5  # the square starts this far inside the rim (the disk outline)
 GAP_SIGMA_FLOOR_PX = 0.02  # the spread is at least this (sub-pixel precision of a rim fit)
-CLIPPED_SHARE = 0.02  # gap pixels at black or full scale beyond this share: the noise is censored
-ONE_SIGMA_LOW = 0.15866  # Φ(−1): a normal's share below μ − σ
 GAP_RING = 0.25  # noise is judged in the gaps up to this fraction of the smallest radius out
 IQR_TO_SIGMA = 1.349  # interquartile range of a normal distribution per unit σ
 DISK_RINGS = 8  # a grain's levels are sampled on this many rings (about 200 points)
@@ -114,25 +113,6 @@ def background_noise(image: np.ndarray, x, y, r, *, gaps=None, floor=None,
     sigma = difference_noise(diff, floor)
     return max(sigma, censored_noise(image[free])) if censored else sigma
 
-
-def censored_noise(values: np.ndarray) -> float:
-    """Noise σ of pixel values of which a share is clipped at black or full scale (0 if
-    under :data:`CLIPPED_SHARE` or over half of them are).
-
-    Where the noise reaches the background level (a dark field's gaps at σ ≈ its
-    background), the camera clips a share of the pixels at 0 and the neighbour
-    differences shrink with them (at σ = 2× the background by 30 %). The side of the
-    distribution the clip does not reach still shows σ: the distance from the median to
-    the 84.13th (clipped at black) or 15.87th (clipped at full scale) percentile.
-    """
-    v = np.asarray(values, dtype=float).ravel()
-    if v.size < 100:
-        return 0.0
-    low, high = float(np.mean(v <= 0.0)), float(np.mean(v >= 1.0))
-    if max(low, high) < CLIPPED_SHARE or max(low, high) >= 0.5:
-        return 0.0
-    q16, q50, q84 = np.percentile(v, (100 * ONE_SIGMA_LOW, 50.0, 100 * (1 - ONE_SIGMA_LOW)))
-    return float(q84 - q50 if low >= high else q50 - q16)
 
 
 def nearest_gaps(a, b, gap, n, rank=NEIGHBOUR_RANK) -> np.ndarray:

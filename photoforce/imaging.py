@@ -11,6 +11,8 @@ import cv2
 import numpy as np
 
 MAD_TO_SIGMA = 1.4826
+CLIPPED_SHARE = 0.02  # pixels at black or full scale beyond this share: the noise is censored
+ONE_SIGMA_LOW = 0.15866  # Φ(−1): a normal's share below μ − σ
 """Standard deviation of a normal distribution per unit of its median absolute deviation."""
 
 
@@ -46,6 +48,26 @@ def difference_noise(differences: np.ndarray, floor: float = 0.0) -> float:
         return float(floor)
     mad = float(MAD_TO_SIGMA * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
     return max(mad, float(floor))
+
+
+def censored_noise(values: np.ndarray) -> float:
+    """Noise σ of pixel values of which a share is clipped at black or full scale (0 if
+    under :data:`CLIPPED_SHARE` or over half of them are).
+
+    Where the noise reaches the background level (a dark field's gaps at σ ≈ its
+    background), the camera clips a share of the pixels at 0 and the neighbour
+    differences shrink with them (at σ = 2× the background by 30 %). The side of the
+    distribution the clip does not reach still shows σ: the distance from the median to
+    the 84.13th (clipped at black) or 15.87th (clipped at full scale) percentile.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    if v.size < 100:
+        return 0.0
+    low, high = float(np.mean(v <= 0.0)), float(np.mean(v >= 1.0))
+    if max(low, high) < CLIPPED_SHARE or max(low, high) >= 0.5:
+        return 0.0
+    q16, q50, q84 = np.percentile(v, (100 * ONE_SIGMA_LOW, 50.0, 100 * (1 - ONE_SIGMA_LOW)))
+    return float(q84 - q50 if low >= high else q50 - q16)
 
 
 def quantisation_noise(image: np.ndarray) -> float:

@@ -17,8 +17,8 @@ from photoforce import photoelastic as pe
 from photoforce import solve, synth
 from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
-from photoforce.contacts import background_noise, censored_noise
-from photoforce.imaging import difference_noise, quantisation_noise
+from photoforce.contacts import background_noise
+from photoforce.imaging import censored_noise, difference_noise, quantisation_noise
 from photoforce.solve.calibrate import first_limit, misfit_cap, misfit_limit, noise_misfit
 from photoforce.tables import WALL
 

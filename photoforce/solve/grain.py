@@ -351,12 +351,11 @@ def grain_fitting(image, x_px, y_px, r_px, beta, scene: Scene, *, options=None, 
                         photometry)
     if isinstance(prepared, GrainFit):
         return prepared
-    patch, cx, cy, sample, (window, pad, binning) = prepared
+    patch, cx, cy, sample, (window, pad, binning), (fit_scene, opts, fit_r) = prepared
     if binning > 1:  # the blur named in image pixels: the models take it ÷ binning
         photometry = photometry.replace(blur_px=scene.blur_px)
-        scene, opts, r_px = _binned_scene(scene, opts, r_px, binning)
-    return _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, (gain, background), window,
-                    keep_model, photometry, level_prior, rough, pad, binning)
+    return _fitting(patch, cx, cy, fit_r, beta, sample, fit_scene, opts, (gain, background),
+                    window, keep_model, photometry, level_prior, rough, pad, binning)
 
 
 def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, edge, photometry):
@@ -366,13 +365,15 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     -------
     GrainFit or tuple
         An unsolved fit (no_contacts, edge, one_contact, saturated, too_few_pixels), or
-        (patch, cx, cy, sample, (window, pad, binning)): the patch (fractions of full
+        (patch, cx, cy, sample, (window, pad, binning), (scene, opts, r_px)): the patch
+        (fractions of full
         scale, as recorded; widened past the image border by repeating its last pixels
         where the border cuts the window but not the disk; averaged in blocks of
         ``binning`` px where the disk would be fitted on every fourth pixel or sparser,
         :data:`BIN_STRIDE`), the disk centre in it (px, blocks), the bool mask of the
-        fitted pixels, the window (r0, r1, c0, c1) in ``image`` and the widening (top,
-        bottom, left, right; px).
+        fitted pixels, the window (r0, r1, c0, c1) in ``image``, the widening (top,
+        bottom, left, right; px), and the scene, options and radius the fit works in
+        (in blocks where ``binning`` > 1, :func:`_binned_scene`).
     """
     margin = blur_half_width(scene.blur_px) + WINDOW_MARGIN_PX
     window, _ = grain_window(x_px, y_px, r_px, margin, image.shape)
@@ -408,7 +409,7 @@ def _prepare(image, x_px, y_px, r_px, beta, scene, opts, saturated, bit_depth, e
     n_pix = int(sample.sum())
     if n_pix < _fewest_pixels(opts, k, scene.frictionless, photometry):
         return unsolved(k, "too_few_pixels", n_pix, window)
-    return patch, cx, cy, sample, (window, pad, binning)
+    return patch, cx, cy, sample, (window, pad, binning), (scene, opts, r_px)
 
 
 def bin_factor(n_pixels: int, opts: SolveOptions) -> int:

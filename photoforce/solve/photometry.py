@@ -29,10 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photoforce.config import Scene
+from photoforce.config import SOLVE_TERMS, Scene
 
 #: Model terms in the order the outputs list them; each is a switch of SolveOptions.
-TERMS = ("response", "blur", "bandwidth", "contact_width", "leak", "illumination", "residual")
+TERMS = SOLVE_TERMS
 RESIDUAL_COLUMNS = 12  # six quadratic polynomials for each of t(σxx − σyy) and t σxy
 DARK_FLOOR = 0.5 / 255  # a zero count is read as half a count of 8 bits before the response
 MAX_LEAK = 0.5  # share of the light a dark field keeps: at most half (else it is no dark field)
