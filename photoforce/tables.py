@@ -88,7 +88,10 @@ Status columns:
   (``poor_fit``; with ``unresolved``: the fitted fringes are finer than the
   pixels, over 0.5 fringe/px, on most of the disk, where a branch a few fringes
   off fits about as well as the right one; with ``unbalanced``: the fit's own
-  loads leave a net force and torque over half their sum), or solved with a caution
+  loads leave a net force and torque over half their sum; with ``residual``: the fit's
+  residual birefringence, 0.1 fringe RMS or more, carries more fringes than its loads
+  — Σ f_n / 2 over the one-fringe force — so the loads are not told apart from it),
+  or solved with a caution
   (``not_converged``, ``ill_conditioned``).
 - grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain
   is solved (from its own fit or its neighbour's, after reconciliation) and

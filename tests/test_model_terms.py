@@ -292,3 +292,41 @@ def test_the_shared_terms_fit_stops_after_two_trials_that_raise_the_misfit():
     out, _ = terms.fit_shared(refit, gather, model, ["fit"], ["blur"], 30.0, scene, start)
     assert len(refits) == terms.GN_REJECTS < terms.GN_ROUNDS
     assert out is model  # nothing accepted: the model it had
+
+
+def _residual_disk(load_fringes: float, residual_fringes: float):
+    """A frictional disk (r = 30 px) squeezed diametrically to ``load_fringes`` at its
+    centre, with a residual birefringence t(σxx − σyy) of ``residual_fringes`` (uniform
+    and a gradient across the disk), rendered by the solver's model: (image, beta)."""
+    beta = np.array([0.3, 0.3 + np.pi])
+    shape, c, r = (78, 78), 38.4, 30.0
+    disk = np.hypot(*np.mgrid[0:78, 0:78] - c) < r + 2
+    model = solve.GrainModel(shape, c, c, r, beta, disk, scene=SCENE, oversample=4,
+                             frictionless=False, photometry=Photometry(residual=True))
+    f_1 = pe.force_from_fringes(1.0, 2 * r * MPP, FS)
+    coef = np.zeros(model.n_basis - model.n_forces)
+    coef[0], coef[1] = residual_fringes * FS, 0.3 * residual_fringes * FS
+    q = np.concatenate((pe.pack_forces(np.full(2, load_fringes * f_1), np.zeros(2)), coef))
+    image = np.zeros(shape)
+    image[disk] = model.light(q, jac=False)[0]
+    return image, c, r, beta
+
+
+@pytest.mark.parametrize("load_fringes, flagged", [(0.0, True), (1.0, False)])
+def test_a_fit_whose_residual_birefringence_outweighs_its_loads_is_not_trusted(load_fringes,
+                                                                               flagged):
+    """0.15 fringe of residual birefringence: on an unloaded disk with two declared
+    contacts the fit explains the pattern by the residual field alone (its loads ≈ 0, its
+    misfit ≈ 0) — flagged ``poor_fit,residual``, no forces, whatever the misfit; with a
+    1-fringe load the loads dominate, the fit is trusted and right."""
+    image, c, r, beta = _residual_disk(load_fringes, 0.15)
+    fit = solve.solve_grain(image, c, c, r, beta, SCENE, gain=1.0, background=0.0,
+                            photometry=Photometry(residual=True))
+    assert 0.13 < fit.residual_fringes < 0.17
+    assert ("residual" in fit.flag.split(",")) is flagged
+    assert fit.solved is not flagged
+    if flagged:
+        assert fit.misfit < 0.01  # a perfect fit, not trusted all the same
+    else:
+        f_1 = pe.force_from_fringes(1.0, 2 * r * MPP, FS)
+        np.testing.assert_allclose(fit.f_n, f_1, rtol=0.002)

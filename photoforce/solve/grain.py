@@ -22,6 +22,13 @@
   :data:`UNRESOLVED_SHARE` of its pixels rests on aliased, blurred fringes, where a
   branch a few fringes off fits about as well: unless it reproduces the image to
   ``misfit_floor``, it is flagged ``poor_fit,unresolved`` (not trusted).
+- **Residual birefringence.** With the ``residual`` term, a fit whose residual field
+  (RMS over the disk, :func:`_residual_fringes`) has :data:`MIN_RESIDUAL_FRINGES` or
+  more and more fringes than its loads (their diametral equivalent, Σ f_n / 2 over the
+  one-fringe force) explains the pattern by the residual field: the loads are not
+  separable from it, so it is flagged ``poor_fit,residual`` (not trusted). On a
+  12-fringe frictional scene without residual birefringence, such fits gave
+  zero forces on four loaded contacts and passed.
 - **Report.** RMS residual, converged flag, condition number of the weighted
   Jacobian, standard errors from the Gauss–Newton covariance (noise variance from the
   residual). Grains with one contact, cut by the image border (or flagged ``edge``),
@@ -82,6 +89,9 @@ NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; f
 UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
 # on aliased, blurred fringes: a branch a few fringes off fits about as well (not trusted
 # unless its misfit is below ``misfit_floor``)
+MIN_RESIDUAL_FRINGES = 0.1  # a residual birefringence of this RMS fringe order or more …
+# … that carries more fringes than the loads (Σ f_n / 2 over the one-fringe force) explains
+# the grain's pattern by itself: the loads are not told apart from it (not trusted)
 STIFF_SHARE = 0.25  # on this share already the gradient map aliases: the rescue runs whatever
 # the misfit (a fit half a fringe off per contact stays below the poor-fit limit)
 
@@ -601,6 +611,13 @@ def own_imbalance(theta: np.ndarray, fitting: GrainFitting) -> float:
     return float(np.linalg.norm(admitted_balance(fitting.beta, frictionless) @ theta)) / load
 
 
+def load_fringes(theta: np.ndarray, fitting: GrainFitting) -> float:
+    """The fringes a grain's loads make: their diametral equivalent Σ f_n / 2 over the
+    one-fringe force (the fringe order at the centre of a disk squeezed by it)."""
+    f_n = theta if fitting.scene.frictionless else theta[0::2]
+    return float(np.sum(np.abs(f_n))) / 2 / one_fringe_force(fitting.r_px, fitting.scene)
+
+
 def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
     """Errors, condition number, flags and the quadratic model of the pixel misfit at the fit."""
     problem, opts = fitting.problem, fitting.opts
@@ -640,12 +657,16 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
     unresolved = (unresolved_share(problem, run.p) > UNRESOLVED_SHARE
                   and misfit > opts.misfit_floor)
     unbalanced = own_imbalance(theta, fitting) > MAX_OWN_IMBALANCE
-    if misfit > opts.misfit or unresolved or unbalanced:
+    residual_fringes = _residual_fringes(run.p[m:problem.n_basis], fitting.scene)
+    residual = residual_fringes >= max(MIN_RESIDUAL_FRINGES, load_fringes(theta, fitting))
+    if misfit > opts.misfit or unresolved or unbalanced or residual:
         flags.append("poor_fit")
     if unresolved:
         flags.append("unresolved")
     if unbalanced:
         flags.append("unbalanced")
+    if residual:
+        flags.append("residual")
     if not run.converged:
         flags.append("not_converged")
     if cond > opts.max_cond:
@@ -673,7 +694,7 @@ def _finish(run: LMResult, fitting: GrainFitting) -> GrainFit:
         residual=float(np.sqrt(np.mean((recorded - fitting.raw) ** 2))), misfit=misfit,
         converged=bool(run.converged), cond=cond, flag=",".join(flags), gain=float(gain),
         background=float(background), gain_x=float(g_x), gain_y=float(g_y),
-        residual_fringes=_residual_fringes(run.p[m:problem.n_basis], fitting.scene),
+        residual_fringes=residual_fringes,
         n_pixels=n, binning=fitting.binning, cost=float(run.cost), theta=theta.copy(),
         params=run.p.copy(),
         information=info,
