@@ -106,8 +106,10 @@ def frame_quality(grains: pd.DataFrame, contacts: pd.DataFrame, noise: float) ->
     read noise dominates; above 1 where shot noise does, as on bright fringes),
     ``two_sided_median``
     (median disagreement), ``two_sided_n``,
-    ``imbalance_median`` (median own-fit net force), ``torque_median`` and
-    ``rank_agreement``.
+    ``imbalance_median`` (median own-fit net force), ``torque_median``,
+    ``rank_agreement`` and ``error_scale`` (the grain table's: how much larger the
+    forces' errors are than the fits' noise alone says, from the two sides of each
+    contact, :func:`photoforce.solve.assemble.error_scale`; NaN: not measured).
     """
     mask = grains["solved"].to_numpy(dtype=bool) if "solved" in grains else np.ones(
         len(grains), bool)
@@ -129,4 +131,6 @@ def frame_quality(grains: pd.DataFrame, contacts: pd.DataFrame, noise: float) ->
         "torque_median": float(balance["net_torque"].median()) if len(balance) else
         float("nan"),
         "rank_agreement": rank_agreement(contacts),
+        "error_scale": float(grains["error_scale"].iloc[0]) if "error_scale" in grains and len(
+            grains) else float("nan"),
     }

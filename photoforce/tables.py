@@ -61,9 +61,13 @@ solve              grains; contact rows with  grain ``solved``, ``flag``, fit
                                               terms (``model_terms``,
                                               ``response_gamma``, ``bandwidth``,
                                               ``leak``, ``blur_px``,
-                                              ``contact_width_px``); contact
+                                              ``contact_width_px``) and its
+                                              ``error_scale``; contact
                                               ``f_n``, ``f_t`` (NaN when unknown),
                                               ``solved``, ``flag``, errors
+                                              (``f_n_err``, ``f_t_err``: the
+                                              fits' standard errors times
+                                              ``error_scale`` where measured)
 stress             grains with                grain ``sxx … angle`` (NaN when not
                    ``stress_valid``; their    measured) and ``stress_valid``; the
                    valid, solved contacts     frame's Σ over those grains

@@ -17,7 +17,10 @@ Per case: disk recall (detected disks matched to true ones), the share of
 loaded true contacts (above 0.1 of the median load) that are solved, median
 and p95 vector force error over those, the share of grains flagged, and
 **wrong unflagged**: solved loaded contacts whose force is off by more than 5 %
-(a cliff shows as a jump; a trusted wrong force must not happen anywhere).
+(a cliff shows as a jump; a trusted wrong force must not happen anywhere); and
+whether the reported standard errors are honest: the median of |f − f_true| / σ over
+the solved loaded contacts (1.18 for honest errors, μ > 0; 0.67 frictionless) with the
+frame's ``error_scale`` they include.
 """
 
 from __future__ import annotations
@@ -80,6 +83,7 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
     table = truth.compare_forces(result.grains, result.contacts, frame.grains, contacts)
     loaded = table[table["load"] > 0.1]
     errors = loaded.loc[loaded["solved"], "error"].to_numpy()
+    z = error_over_sigma(result.contacts, table[table["load"] > 0.1])
     matched = truth.grain_match(result.grains, frame.grains)
     return {**row,
             "recall": len(set(matched.values())) / len(frame.grains),
@@ -88,7 +92,24 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
             "p95_error": float(np.percentile(errors, 95)) if errors.size else float("nan"),
             "flagged": float(result.grains["flag"].str.contains(
                 "poor_fit|not_converged|ill_conditioned").mean()),
-            "wrong_unflagged": int((errors > WRONG).sum())}
+            "wrong_unflagged": int((errors > WRONG).sum()),
+            "error_scale": float(result.grains["error_scale"].iloc[0]),
+            "z_median": float(np.median(z)) if z.size else float("nan")}
+
+
+def error_over_sigma(contacts, compared) -> np.ndarray:
+    """|f − f_true| / σ of the solved loaded contacts, σ their reported standard errors
+    (f_n_err, f_t_err in quadrature per component; honest errors: median 1.18 frictional,
+    0.67 frictionless): rows matched by their reconciled force."""
+    errs = contacts.loc[contacts["solved"], ["f_n", "f_t", "f_n_err", "f_t_err"]]
+    rows = compared[compared["solved"]].merge(errs.drop_duplicates(["f_n", "f_t"]),
+                                              on=["f_n", "f_t"], how="left")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_n = (rows["f_n"] - rows["f_n_true"]) ** 2 / rows["f_n_err"] ** 2
+        z_t = np.where(rows["f_t_err"] > 0,
+                       (rows["f_t"] - rows["f_t_true"]) ** 2 / rows["f_t_err"] ** 2, 0.0)
+    z = np.sqrt(z_n + z_t).to_numpy(float)
+    return z[np.isfinite(z)]
 
 
 def main() -> None:
@@ -111,7 +132,9 @@ def main() -> None:
                       f"mu {r['friction']:<4g} r {r['radius']:<4g}: recall {r['recall']:.3f} "
                       + (f"solved {r['solved']:.1%} median {r['median_error']:.2%} "
                          f"p95 {r['p95_error']:.2%} flagged {r['flagged']:.1%} "
-                         f"wrong unflagged {r['wrong_unflagged']}" if "error" not in r else
+                         f"wrong unflagged {r['wrong_unflagged']} "
+                         f"|Δf|/σ {r['z_median']:.2f} (scale {r['error_scale']:.2f})"
+                         if "error" not in r else
                          f"error: {r['error']}"), flush=True)
     table = pd.DataFrame(rows)
     print(f"\nwrong unflagged forces (> {WRONG:.0%}) in the whole sweep: "

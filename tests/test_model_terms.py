@@ -330,3 +330,29 @@ def test_a_fit_whose_residual_birefringence_outweighs_its_loads_is_not_trusted(l
     else:
         f_1 = pe.force_from_fringes(1.0, 2 * r * MPP, FS)
         np.testing.assert_allclose(fit.f_n, f_1, rtol=0.002)
+
+
+def test_standard_errors_include_the_model_error_the_two_sides_of_a_contact_show():
+    """30 walled disks, 3 fringes, the independent renderer and a realistic camera: the
+    fits' own standard errors count the pixel noise alone and are ~2.7× too small (median
+    |f − f_true|/σ over the solved contacts; 1.18 for honest errors, the median of χ₂);
+    scaled by the frame's ``error_scale`` — measured on the contacts both grains fitted,
+    no truth used — they are honest to within a factor 1.5."""
+    pack = packing.jammed_packing(30, 1e-3, friction=0.5, walls=True, seed=3)
+    grains, contacts, info = packing.packing_to_scene(pack, radius_px_small=R,
+                                                      meters_per_pixel=MPP, fringe_value=FS,
+                                                      mean_fringes=3.0)
+    frame = render_mismatch(grains, contacts, SCENE, (info["height_px"], info["width_px"]),
+                            Effects(), Camera(), seed=1)
+    out, found = solve.solve_frame(frame.fringe / 255.0, frame.grains,
+                                   contacts.drop(columns=["f_n", "f_t"]).assign(valid=True),
+                                   SCENE, saturated=frame.fringe == 255,
+                                   options=solve.solve_options(SCENE, radius_range=0.0))
+    scale = out["error_scale"].iloc[0]
+    assert (out["error_scale"] == scale).all() and scale > 2.0
+    loaded = found["solved"].to_numpy() & (np.hypot(contacts["f_n"], contacts["f_t"])
+                                           > 0.1 * contacts["f_n"].median()).to_numpy()
+    z = np.hypot((found["f_n"] - contacts["f_n"]) / found["f_n_err"],
+                 (found["f_t"] - contacts["f_t"]) / found["f_t_err"])[loaded]
+    assert loaded.sum() > 50
+    assert 1.18 / 1.5 < np.median(z) < 1.18 * 1.5 < np.median(z * scale)

@@ -350,6 +350,35 @@ def test_reconcile_weights_the_two_sides_by_their_information():
     assert np.allclose(e_n, 1 / np.sqrt(5)) and np.all(sides == 2)
 
 
+def _two_sided_fits(n_contacts, spread, sigma, seed=0):
+    """Grain pairs (2k, 2k + 1) sharing contact k, each side's own fit the true force plus
+    noise of standard deviation ``spread`` per component, reporting the error ``sigma``."""
+    rng = np.random.default_rng(seed)
+    fits, rows, table = [], [], []
+    for k in range(n_contacts):
+        for side in (0, 1):
+            f = np.array([1.0, 0.1]) + rng.normal(0.0, spread, 2)
+            fits.append(solve.GrainFit(f_n=f[:1], f_t=f[1:], f_n_err=np.full(1, sigma),
+                                       f_t_err=np.full(1, sigma), theta=f.copy()))
+            rows.append(np.array([2 * k + side]))
+            table.append({"contact_id": k, "i": 2 * k + side, "j": 2 * k + 1 - side,
+                          "wall": "", "beta": 0.0 if side == 0 else np.pi})
+    return fits, rows, pd.DataFrame(table)
+
+
+@pytest.mark.parametrize("spread, expected", [(0.05, 5.0), (0.005, 1.0)])
+def test_error_scale_is_the_two_sided_spread_over_the_reported_errors(spread, expected):
+    """Own fits that scatter 5× (or 0.5×) their reported σ = 0.01: the scale is 5 (within
+    the sampling error of a median over 400 contacts), and never below 1; with fewer than
+    MIN_TWO_SIDED contacts it is not measured (NaN)."""
+    fits, rows, contacts = _two_sided_fits(400, spread, 0.01)
+    scale = solve.assemble.error_scale(fits, rows, contacts, frictionless=False)
+    assert scale == pytest.approx(expected, rel=0.08)
+    few = solve.assemble.MIN_TWO_SIDED - 1
+    fits, rows, contacts = _two_sided_fits(few, spread, 0.01)
+    assert np.isnan(solve.assemble.error_scale(fits, rows, contacts, frictionless=False))
+
+
 @pytest.fixture(scope="module")
 def packed_frame():
     from photoforce import packing

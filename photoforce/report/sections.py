@@ -213,7 +213,11 @@ def frame_section(k: int, frame: FrameOutput, scene: Scene, figs: Figures) -> tu
               f"{np.median(imbalance):.3g}, {np.percentile(imbalance, 95):.3g}"),
              ("two-sided disagreement of a contact's own fits: median, p95 (contacts)",
               "–" if sides.empty else f"{np.median(sides):.3g}, "
-              f"{np.percentile(sides, 95):.3g} ({len(sides)})")]
+              f"{np.percentile(sides, 95):.3g} ({len(sides)})"),
+             ("error scale: the forces' errors over the fits' noise-only errors, from the "
+              "two sides of each contact",
+              number(float(grains["error_scale"].iloc[0]), ".3g")
+              if "error_scale" in grains and len(grains) else "–")]
     png = figs.draw(f"{frame.name}: force network", figures.force_network,
                     image.fringe if image is not None else None, grains, contacts,
                     frame.walls_px)

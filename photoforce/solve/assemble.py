@@ -11,6 +11,9 @@ from photoforce.solve.job import FrameModel
 from photoforce.solve.network import reconcile
 from photoforce.tables import WALL, force_vectors
 
+MIN_TWO_SIDED = 5  # contacts fitted from both sides needed to measure the errors' scale
+CHI2_MEDIAN = {1: 0.454936, 2: 2.0 * np.log(2.0)}  # median of χ² with 1 and 2 degrees of freedom
+
 
 def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFrame,
                  rows: list[np.ndarray], scene: Scene,
@@ -38,12 +41,17 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     -------
     grains_out, contacts_out : pandas.DataFrame
         With the columns :func:`photoforce.solve.solve_frame` documents; contact
-        forces reconciled over the network (:func:`photoforce.solve.network.reconcile`).
+        forces reconciled over the network (:func:`photoforce.solve.network.reconcile`),
+        their standard errors times the frame's :func:`error_scale` (column
+        ``error_scale`` of the grains; NaN: not measured, errors as the fits give them).
     """
     f_n, f_t, e_n, e_t, sides = reconcile(fits, rows, contacts, scene.frictionless,
                                           scene.friction)
+    scale = error_scale(fits, rows, contacts, scene.frictionless)
     c = contacts.copy()
-    c["f_n"], c["f_t"], c["f_n_err"], c["f_t_err"], c["sides"] = f_n, f_t, e_n, e_t, sides
+    c["f_n"], c["f_t"], c["sides"] = f_n, f_t, sides
+    c["f_n_err"], c["f_t_err"] = e_n * np.nan_to_num(scale, nan=1.0), e_t * np.nan_to_num(
+        scale, nan=1.0)
     own_n, own_t = np.full(len(c), np.nan), np.full(len(c), np.nan)  # each grain's own fit
     for fit, rr in zip(fits, rows, strict=True):
         if fit.theta is not None:
@@ -67,6 +75,7 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     g["gain_x"] = [f.gain_x for f in fits]
     g["gain_y"] = [f.gain_y for f in fits]
     g["residual_fringes"] = [f.residual_fringes for f in fits]
+    g["error_scale"] = scale
     ph = model.photometry
     g["model_terms"] = ",".join(ph.terms)
     # the response exponent is not "gamma": that column is Γ_i = Tr Σ_i (photoforce.stress)
@@ -88,6 +97,45 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
             net[k] = np.hypot(*vectors[rr].sum(axis=0)) / total
     g["net_force"] = net
     return g, c
+
+
+def error_scale(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFrame,
+                frictionless: bool) -> float:
+    """How much larger the forces' errors are than the fits' standard errors say, measured
+    on the frame's contacts fitted from both sides (NaN with fewer than
+    :data:`MIN_TWO_SIDED`; never below 1).
+
+    A fit's standard errors count the pixel noise alone; the model's own error (sampling,
+    radius, blur, unmodelled light) moves a grain's forces as well, but differently in
+    the two grains of a contact. The two own fits of contact ij then differ by
+    Δ = (Δf_n, Δf_t) with Δf ~ N(0, s²(σ_i² + σ_j²)) per component, and
+    s² = median(Σ Δf² / (σ_i² + σ_j²)) / median(χ²_d), d = 1 (frictionless) or 2.
+    On the 40-disk frames of ``pipelines/bench_robust.py`` (independent renderer) s = 2.4
+    at 1.5 fringes and 18 at 8 fringes, where the median |f − f_true| / σ was 2.2 and 18
+    (0.91 and 0.99 after scaling; 1.18 for honest errors). An error common to both
+    grains (a frame-wide scale) is not measured this way.
+    """
+    own = {}
+    for fit, rr in zip(fits, rows, strict=True):
+        if fit.solved:
+            for pos, fn, ft, en, et in zip(rr, fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err,
+                                           strict=True):
+                own[pos] = (fn, ft, en, et)
+    ids, i, j = (contacts[k].to_numpy() for k in ("contact_id", "i", "j"))
+    first = {ids[p]: p for p in own if j[p] != WALL and i[p] < j[p]}
+    q = []
+    for p in own:
+        if j[p] == WALL or i[p] < j[p] or ids[p] not in first:
+            continue
+        a, b = own[first[ids[p]]], own[p]
+        terms = [(a[0] - b[0]) ** 2 / (a[2] ** 2 + b[2] ** 2)]
+        if not frictionless:
+            terms.append((a[1] - b[1]) ** 2 / (a[3] ** 2 + b[3] ** 2))
+        if np.all(np.isfinite(terms)):
+            q.append(sum(terms))
+    if len(q) < MIN_TWO_SIDED:
+        return float("nan")
+    return float(max(1.0, np.sqrt(np.median(q) / CHI2_MEDIAN[1 if frictionless else 2])))
 
 
 def _contact_flags(contacts: pd.DataFrame, flag_of: dict) -> list[str]:
