@@ -20,7 +20,8 @@ and p95 vector force error over those, the share of grains flagged, and
 (a cliff shows as a jump; a trusted wrong force must not happen anywhere); and
 whether the reported standard errors are honest: the median of |f − f_true| / σ over
 the solved loaded contacts (1.18 for honest errors, μ > 0; 0.67 frictionless) with the
-frame's ``error_scale`` they include.
+frame's ``error_scale`` they include, and how many wrong unflagged forces are off by more
+than 3 of their σ too (the rest, its error bar says, can be 5 % off).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ AXES = {
     "radius": [12.0, 20.0, 30.0, 50.0, 80.0],
 }
 WRONG = 0.05  # a solved force off by more than this is a wrong force
+BEYOND = 3.0  # … and beyond its reported errors when off by more than this many σ as well
 
 
 def noisy_particle(particle: np.ndarray, noise: float, seed: int) -> np.ndarray:
@@ -83,7 +85,7 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
     table = truth.compare_forces(result.grains, result.contacts, frame.grains, contacts)
     loaded = table[table["load"] > 0.1]
     errors = loaded.loc[loaded["solved"], "error"].to_numpy()
-    z = error_over_sigma(result.contacts, table[table["load"] > 0.1])
+    z, off = error_over_sigma(result.contacts, loaded)
     matched = truth.grain_match(result.grains, frame.grains)
     return {**row,
             "recall": len(set(matched.values())) / len(frame.grains),
@@ -93,14 +95,16 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
             "flagged": float(result.grains["flag"].str.contains(
                 "poor_fit|not_converged|ill_conditioned").mean()),
             "wrong_unflagged": int((errors > WRONG).sum()),
+            "wrong_beyond_errors": int(((off > WRONG) & (z > BEYOND)).sum()),
             "error_scale": float(result.grains["error_scale"].iloc[0]),
             "z_median": float(np.median(z)) if z.size else float("nan")}
 
 
-def error_over_sigma(contacts, compared) -> np.ndarray:
-    """|f − f_true| / σ of the solved loaded contacts, σ their reported standard errors
-    (f_n_err, f_t_err in quadrature per component; honest errors: median 1.18 frictional,
-    0.67 frictionless): rows matched by their reconciled force."""
+def error_over_sigma(contacts, compared) -> tuple[np.ndarray, np.ndarray]:
+    """|f − f_true| / σ of the solved contacts of ``compared``, σ their reported standard
+    errors (f_n_err, f_t_err in quadrature per component; honest errors: median 1.18
+    frictional, 0.67 frictionless), and their vector errors; rows matched by their
+    reconciled force."""
     errs = contacts.loc[contacts["solved"], ["f_n", "f_t", "f_n_err", "f_t_err"]]
     rows = compared[compared["solved"]].merge(errs.drop_duplicates(["f_n", "f_t"]),
                                               on=["f_n", "f_t"], how="left")
@@ -109,7 +113,8 @@ def error_over_sigma(contacts, compared) -> np.ndarray:
         z_t = np.where(rows["f_t_err"] > 0,
                        (rows["f_t"] - rows["f_t_true"]) ** 2 / rows["f_t_err"] ** 2, 0.0)
     z = np.sqrt(z_n + z_t).to_numpy(float)
-    return z[np.isfinite(z)]
+    keep = np.isfinite(z)
+    return z[keep], rows["error"].to_numpy(float)[keep]
 
 
 def main() -> None:
@@ -133,12 +138,15 @@ def main() -> None:
                       + (f"solved {r['solved']:.1%} median {r['median_error']:.2%} "
                          f"p95 {r['p95_error']:.2%} flagged {r['flagged']:.1%} "
                          f"wrong unflagged {r['wrong_unflagged']} "
+                         f"(beyond 3σ {r['wrong_beyond_errors']}) "
                          f"|Δf|/σ {r['z_median']:.2f} (scale {r['error_scale']:.2f})"
                          if "error" not in r else
                          f"error: {r['error']}"), flush=True)
     table = pd.DataFrame(rows)
     print(f"\nwrong unflagged forces (> {WRONG:.0%}) in the whole sweep: "
-          f"{int(table['wrong_unflagged'].fillna(0).sum())}")
+          f"{int(table['wrong_unflagged'].fillna(0).sum())}, of them beyond "
+          f"{BEYOND:g} of their standard errors: "
+          f"{int(table['wrong_beyond_errors'].fillna(0).sum())}")
     write_json(args.out, {"benchmark": "robustness sweep", "grains": args.grains,
                           "rows": table.to_dict("records")})
     print(f"wrote {args.out}")
