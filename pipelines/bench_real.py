@@ -9,8 +9,9 @@ grains found (and expected, from ``pipelines/real_scenes/expected.csv``), the
 share of grains with ≥ 2 valid contacts that are solved, the fit residual over
 the image noise (median over solved grains), two-sided agreement (median
 disagreement of the two grains' own fits of one contact), the net-force
-imbalance of the grains' own fits (median |Σf|/Σf_n), negative fitted gains,
-and seconds per grain. Per set: the coefficient of variation of the fitted
+imbalance of the grains' own fits (median |Σf|/Σf_n), the frame's error scale
+(how much larger the forces' errors are than the fits' noise-only errors, from the
+two sides of each contact), negative fitted gains, and seconds per grain. Per set: the coefficient of variation of the fitted
 forces down ``lab_column`` (each disk carries about the same load), the
 linearity of the fitted load against the applied one over ``lab_calibration``
 (R² and scatter, ``photoforce.calibrate``), and the Step09 crop against the
@@ -76,6 +77,7 @@ def photo_row(set_name: str, path: Path, scene, expected: dict) -> tuple[dict, a
         "residual_over_noise": summary["residual_over_noise"],
         "two_sided_median": summary["two_sided_median"], "two_sided_n": summary["two_sided_n"],
         "imbalance_median": summary["imbalance_median"],
+        "error_scale": summary["error_scale"],
         "negative_gain": int((grains.loc[fitted, "i0"] <= 0).sum()),
         "seconds_per_grain": seconds / max(len(grains), 1),
     }, result
@@ -169,7 +171,8 @@ def main() -> None:
         parser.error(f"unknown set(s) {', '.join(unknown)}; known: {', '.join(SETS)}")
     table, extra = run(args.data, sets)
     columns = ["set", "photo", "grains", "expected", "solvable", "solved_share",
-               "residual_over_noise", "two_sided_median", "imbalance_median", "negative_gain",
+               "residual_over_noise", "two_sided_median", "imbalance_median", "error_scale",
+               "negative_gain",
                "seconds_per_grain"]
     shown = table.reindex(columns=columns + ["error"])
     with pd.option_context("display.width", 200, "display.max_columns", 20,
