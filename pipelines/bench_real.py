@@ -11,10 +11,11 @@ the image noise (median over solved grains), two-sided agreement (median
 disagreement of the two grains' own fits of one contact), the net-force
 imbalance of the grains' own fits (median |Σf|/Σf_n), the frame's error scale
 (how much larger the forces' errors are than the fits' noise-only errors, from the
-two sides of each contact), negative fitted gains, and seconds per grain. Per set: the coefficient of variation of the fitted
-forces down ``lab_column`` (each disk carries about the same load), the
-linearity of the fitted load against the applied one over ``lab_calibration``
-(R² and scatter, ``photoforce.calibrate``), and the Step09 crop against the
+two sides of each contact), negative fitted gains, and seconds per grain. Per set:
+the coefficient of variation of the fitted forces down ``lab_column`` (each disk
+carries about the same load), the linearity of the fitted load against the applied
+one over ``lab_calibration`` (R² and scatter, ``photoforce.calibrate``), and the
+Step09 crop against the
 full frame (same grains shifted by 20 rows; median difference of their forces).
 Every setting comes from the scene files in ``pipelines/real_scenes/`` — what a
 user would write from what they know of the set-up — none from this script.
