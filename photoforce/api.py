@@ -237,9 +237,7 @@ def reduce_frame(
     grains, whole = timed("stress", stress.measured_stress, grains, contacts)
     noise = contact_stage.background_noise(frame.fringe, grains["x_px"], grains["y_px"],
                                            grains["r_px"])
-    # a fit on block averages meets the noise of a block: σ over the block side
-    grains["residual_over_noise"] = (grains["residual"] * grains["binning"] / noise
-                                     if noise > 0 else np.nan)
+    grains["residual_over_noise"] = quality.residual_over_noise(grains, noise).to_numpy()
     return FrameResult(name=frame.name, scene=scene, grains=grains, contacts=contacts,
                        stress=whole, walls=walls, frame=frame, noise=noise,
                        stage_seconds=seconds)

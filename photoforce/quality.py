@@ -34,6 +34,26 @@ def _own(contacts: pd.DataFrame) -> pd.DataFrame:
         rows["f_t"].to_numpy(float))]
 
 
+def pair_sides(rows: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
+    """The grain–grain contacts whose two directed rows are both in ``rows``: one row per
+    contact, ``contact_id``, ``i``, ``j`` (i < j) and each of ``columns`` from grain i's
+    row (suffix ``_i``) and grain j's (``_j``)."""
+    rows = rows.loc[rows["j"] != WALL, ["contact_id", "i", "j", *columns]]
+    first = rows[rows["i"] < rows["j"]]
+    second = rows[rows["i"] > rows["j"]]
+    return first.merge(second[["contact_id", *columns]], on="contact_id", suffixes=("_i", "_j"))
+
+
+def residual_over_noise(grains: pd.DataFrame, noise: float) -> pd.Series:
+    """Each grain's RMS fit residual over the image noise σ, indexed by grain id (NaN where
+    it was not fitted, and all NaN for σ ≤ 0). A fit on block averages (``binning`` > 1)
+    meets a block's noise, σ over the block side."""
+    blocks = grains["binning"].to_numpy(float) if "binning" in grains else 1.0
+    ratio = (grains["residual"].to_numpy(float) * blocks / noise if noise > 0
+             else np.full(len(grains), np.nan))
+    return pd.Series(ratio, index=grains["id"].to_numpy())
+
+
 def two_sided(contacts: pd.DataFrame) -> pd.DataFrame:
     """Each grain–grain contact fitted from both sides: the two own-fit forces compared.
 
@@ -43,12 +63,7 @@ def two_sided(contacts: pd.DataFrame) -> pd.DataFrame:
     ``f_j`` (|f| of each side's fit, N) and ``disagreement`` = |(f_n, f_t)_i −
     (f_n, f_t)_j| / ½(|f_i| + |f_j|).
     """
-    rows = _own(contacts)
-    rows = rows.loc[rows["j"] != WALL, ["contact_id", "i", "j", "f_n", "f_t"]]
-    first = rows[rows["i"] < rows["j"]]
-    second = rows[rows["i"] > rows["j"]]
-    both = first.merge(second[["contact_id", "f_n", "f_t"]], on="contact_id",
-                       suffixes=("_i", "_j"))
+    both = pair_sides(_own(contacts), ["f_n", "f_t"])
     size_i = np.hypot(both["f_n_i"], both["f_t_i"])
     size_j = np.hypot(both["f_n_j"], both["f_t_j"])
     gap = np.hypot(both["f_n_i"] - both["f_n_j"], both["f_t_i"] - both["f_t_j"])
@@ -114,9 +129,7 @@ def frame_quality(grains: pd.DataFrame, contacts: pd.DataFrame, noise: float) ->
     mask = grains["solved"].to_numpy(dtype=bool) if "solved" in grains else np.ones(
         len(grains), bool)
     solved = grains[mask]
-    blocks = solved["binning"].to_numpy(float) if "binning" in solved else 1.0
-    with np.errstate(invalid="ignore", divide="ignore"):  # a block's noise: σ / its side
-        ratio = solved["residual"].to_numpy(float) * blocks / noise
+    ratio = residual_over_noise(solved, noise).to_numpy()
     ratio = ratio[np.isfinite(ratio)]
     sides = two_sided(contacts)
     balance = own_imbalance(solved, contacts)

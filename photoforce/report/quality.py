@@ -76,13 +76,6 @@ def force_ratios(contacts: pd.DataFrame) -> np.ndarray:
     return f_n / mean if mean > 0 else np.array([])
 
 
-def residual_over_noise(grains: pd.DataFrame, noise: float) -> pd.Series:
-    """Each fitted grain's RMS fit residual over the image noise σ, indexed by grain id."""
-    residual = pd.Series(grains["residual"].to_numpy(dtype=float), index=grains["id"])
-    residual = residual[np.isfinite(residual)]
-    return residual / noise if noise > 0 else residual.iloc[:0]
-
-
 def grain_flag_counts(grains: pd.DataFrame) -> pd.DataFrame:
     """Grains per flag (a grain with several comma-separated flags counts under each).
 

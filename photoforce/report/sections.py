@@ -14,7 +14,7 @@ import pandas as pd
 
 from photoforce.api import RIM_BAND_PX, fit_images
 from photoforce.config import Scene
-from photoforce.quality import own_imbalance, two_sided
+from photoforce.quality import own_imbalance, residual_over_noise, two_sided
 from photoforce.report import figures, quality
 from photoforce.report.data import FrameOutput, RunOutput
 from photoforce.report.page import esc, facts, figure, number, row, section, table
@@ -193,7 +193,7 @@ def frame_section(k: int, frame: FrameOutput, scene: Scene, figs: Figures) -> tu
     grains, contacts = frame.grains, frame.contacts
     image = frame.image
     noise = quality.fringe_noise(image.fringe, grains) if image is not None else np.nan
-    residuals = quality.residual_over_noise(grains, noise) if image is not None else None
+    residuals = residual_over_noise(grains, noise).dropna() if image is not None else None
     imbalance = own_imbalance(grains, contacts)["net_force"]
     sides = two_sided(contacts)["disagreement"]
     ratios = quality.force_ratios(contacts)

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from photoforce.config import Scene
+from photoforce.quality import pair_sides
 from photoforce.solve.grain import GrainFit
 from photoforce.solve.job import FrameModel
 from photoforce.solve.network import reconcile
@@ -48,10 +49,10 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     f_n, f_t, e_n, e_t, sides = reconcile(fits, rows, contacts, scene.frictionless,
                                           scene.friction)
     scale = error_scale(fits, rows, contacts, scene.frictionless)
+    factor = 1.0 if np.isnan(scale) else scale
     c = contacts.copy()
     c["f_n"], c["f_t"], c["sides"] = f_n, f_t, sides
-    c["f_n_err"], c["f_t_err"] = e_n * np.nan_to_num(scale, nan=1.0), e_t * np.nan_to_num(
-        scale, nan=1.0)
+    c["f_n_err"], c["f_t_err"] = e_n * factor, e_t * factor
     own_n, own_t = np.full(len(c), np.nan), np.full(len(c), np.nan)  # each grain's own fit
     for fit, rr in zip(fits, rows, strict=True):
         if fit.theta is not None:
@@ -115,24 +116,18 @@ def error_scale(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataF
     (0.91 and 0.99 after scaling; 1.18 for honest errors). An error common to both
     grains (a frame-wide scale) is not measured this way.
     """
-    own = {}
+    own = np.full((len(contacts), 4), np.nan)  # each solved grain's (f_n, f_t, σ_n, σ_t)
     for fit, rr in zip(fits, rows, strict=True):
         if fit.solved:
-            for pos, fn, ft, en, et in zip(rr, fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err,
-                                           strict=True):
-                own[pos] = (fn, ft, en, et)
-    ids, i, j = (contacts[k].to_numpy() for k in ("contact_id", "i", "j"))
-    first = {ids[p]: p for p in own if j[p] != WALL and i[p] < j[p]}
-    q = []
-    for p in own:
-        if j[p] == WALL or i[p] < j[p] or ids[p] not in first:
-            continue
-        a, b = own[first[ids[p]]], own[p]
-        terms = [(a[0] - b[0]) ** 2 / (a[2] ** 2 + b[2] ** 2)]
-        if not frictionless:
-            terms.append((a[1] - b[1]) ** 2 / (a[3] ** 2 + b[3] ** 2))
-        if np.all(np.isfinite(terms)):
-            q.append(sum(terms))
+            own[rr] = np.column_stack((fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err))
+    columns = ["n", "t", "sn", "st"]
+    both = pair_sides(contacts[["contact_id", "i", "j"]].assign(
+        **{k: own[:, c] for c, k in enumerate(columns)}), columns)
+    q = (both["n_i"] - both["n_j"]) ** 2 / (both["sn_i"] ** 2 + both["sn_j"] ** 2)
+    if not frictionless:
+        q = q + (both["t_i"] - both["t_j"]) ** 2 / (both["st_i"] ** 2 + both["st_j"] ** 2)
+    q = q.to_numpy(float)
+    q = q[np.isfinite(q)]
     if len(q) < MIN_TWO_SIDED:
         return float("nan")
     return float(max(1.0, np.sqrt(np.median(q) / CHI2_MEDIAN[1 if frictionless else 2])))
