@@ -9,6 +9,7 @@ from photoforce import solve, synth
 from photoforce.camera import NOISELESS, Camera
 from photoforce.config import Scene, SizeClass
 from photoforce.solve import calibrate, grain
+from photoforce.solve import patch as grain_patch
 from photoforce.solve.model import sample_mask
 from photoforce.solve.optimise import levenberg_marquardt
 from photoforce.solve.start import GradientMap
@@ -220,7 +221,7 @@ def test_a_large_blurred_disk_is_fitted_on_block_averages():
     fit = solve.solve_grain(image, cx, cy, 200, beta, scene, gain=1.0, background=0.0,
                             keep_model=True)
     opts = solve.solve_options(scene)
-    assert fit.binning == grain.bin_factor(np.pi * 200**2, opts) == 5
+    assert fit.binning == grain_patch.bin_factor(np.pi * 200**2, opts) == 5
     assert fit.flag == "" and fit.n_pixels <= opts.max_pixels
     assert np.max(force_error(fit, f_n, f_t)) < 2e-3
     r0, r1, c0, c1 = fit.window
@@ -232,7 +233,7 @@ def test_a_large_blurred_disk_is_fitted_on_block_averages():
     inside = np.isfinite(model)
     assert np.isfinite(fit.model[:h, :w]).sum() == inside.sum() * b * b
     assert np.median(np.abs(model[inside] - blocks[inside])) < 0.005  # aligned with them
-    small = grain.bin_factor(np.pi * 30**2, opts)
+    small = grain_patch.bin_factor(np.pi * 30**2, opts)
     assert small == 1  # a strided fit of every 2nd pixel or denser stays as it was
 
 

@@ -13,7 +13,7 @@ from photoforce import solve, synth
 from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
 from photoforce.mismatch import Effects, render_mismatch
-from photoforce.solve import grain
+from photoforce.solve import grain, result
 from photoforce.solve.start import admitted_balance, balanced_start
 from photoforce.tables import WALL
 
@@ -129,7 +129,7 @@ def test_noise_free_unresolved_fit_is_trusted():
                             start=(f_n, f_t))
     problem = grain.grain_fitting(image, cx, cy, R_PX, beta, scene(0.5), gain=1.0,
                                   background=0.0).problem
-    assert grain.unresolved_share(problem, fit.params) > grain.UNRESOLVED_SHARE
+    assert result.unresolved_share(problem, fit.params) > result.UNRESOLVED_SHARE
     assert fit.solved and error(fit, f_n, f_t) < 1e-3
 
 

@@ -10,7 +10,9 @@ contact network by a covariance-weighted least-squares step. One concern a modul
   window, fitted pixels and saturation;
 - :mod:`~photoforce.solve.optimise`: bounded LM (:class:`~.optimise.LMResult`);
 - :mod:`~photoforce.solve.start`: the gradient-map start, the scans and the rescue;
-- :mod:`~photoforce.solve.grain`: :func:`solve_grain` and :class:`GrainFit`;
+- :mod:`~photoforce.solve.patch`: a grain's patch, fitted pixels and binning;
+- :mod:`~photoforce.solve.grain`: :func:`solve_grain`, the start, screening and rescue;
+- :mod:`~photoforce.solve.result`: :class:`GrainFit`, its errors and flags;
 - :mod:`~photoforce.solve.calibrate`: the frame's levels, radius offset and poor-fit
   limit;
 - :mod:`~photoforce.solve.network`: balance rows and :func:`reconcile`;
@@ -19,10 +21,11 @@ contact network by a covariance-weighted least-squares step. One concern a modul
 """
 
 from photoforce.solve.frame import solve_frame
-from photoforce.solve.grain import GrainFit, solve_grain
+from photoforce.solve.grain import solve_grain
 from photoforce.solve.model import GrainModel
 from photoforce.solve.network import balance_matrix, reconcile
 from photoforce.solve.options import SolveOptions, solve_options
+from photoforce.solve.result import GrainFit
 
 __all__ = [
     "GrainFit",

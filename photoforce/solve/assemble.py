@@ -7,9 +7,9 @@ import pandas as pd
 
 from photoforce.config import Scene
 from photoforce.quality import pair_sides
-from photoforce.solve.grain import GrainFit
 from photoforce.solve.job import FrameModel
 from photoforce.solve.network import reconcile
+from photoforce.solve.result import GrainFit
 from photoforce.tables import WALL, force_vectors
 
 MIN_TWO_SIDED = 5  # contacts fitted from both sides needed to measure the errors' scale

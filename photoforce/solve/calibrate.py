@@ -16,10 +16,10 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
-from photoforce.solve.grain import GrainFit
 from photoforce.solve.model import grain_window
 from photoforce.solve.options import SolveOptions
 from photoforce.solve.photometry import encode_slope
+from photoforce.solve.result import GrainFit
 
 CALIBRATION_SHARE = 8  # at most 1/8 of a frame's grains calibrate it: most are fitted at its levels
 MIN_CALIBRATION_GRAINS = 4  # but at least four: their medians must not rest on one grain

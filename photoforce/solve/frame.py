@@ -40,12 +40,13 @@ from photoforce.solve.calibrate import (
     misfit_limit,
     noise_misfit,
 )
-from photoforce.solve.grain import RESCUE_GAIN, GrainFit
+from photoforce.solve.grain import RESCUE_GAIN
 from photoforce.solve.job import FrameJob, FrameModel
 from photoforce.solve.model import quantisation_noise, saturated_pixels
 from photoforce.solve.network import reconcile
 from photoforce.solve.options import SolveOptions, solve_options
 from photoforce.solve.photometry import DARK_FLOOR, MAX_LEAK, TERMS, Photometry, linearise
+from photoforce.solve.result import GrainFit
 from photoforce.solve.terms import (
     GRAIN_TERMS,
     SHARED_TERMS,

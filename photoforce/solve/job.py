@@ -15,10 +15,11 @@ import pandas as pd
 
 from photoforce.config import Scene
 from photoforce.executor import Executor
-from photoforce.solve.grain import GrainFit, solve_grain
+from photoforce.solve.grain import solve_grain
 from photoforce.solve.model import WINDOW_MARGIN_PX, blur_half_width, grain_window
 from photoforce.solve.options import SolveOptions
 from photoforce.solve.photometry import Photometry
+from photoforce.solve.result import GrainFit
 
 PATCH_SLACK_PX = 1  # a task's patch is a pixel wider than solve_grain's window: never clips it
 

@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 from photoforce.solve.optimise import project_cone
 
 if TYPE_CHECKING:
-    from photoforce.solve.grain import GrainFit
+    from photoforce.solve.result import GrainFit
 
 RIDGE = 1e-12  # × the largest diagonal, added to it: round-off never makes the system singular
 MIN_BLOCK = 48  # unknowns: BFS levels merged into blocks at least this large (fewer, larger steps)

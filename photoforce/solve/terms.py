@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from photoforce.config import Scene
-from photoforce.solve.grain import GrainFit, grain_fitting
+from photoforce.solve.grain import grain_fitting
 from photoforce.solve.job import FrameModel, GrainTask, LightField
 from photoforce.solve.model import GrainProblem
 from photoforce.solve.photometry import RESIDUAL_COLUMNS, TERMS, Photometry, encode, encode_slope
+from photoforce.solve.result import GrainFit
 
 SHARED_TERMS = ("response", "blur", "bandwidth", "contact_width")
 GRAIN_TERMS = {"illumination": 4, "residual": RESIDUAL_COLUMNS}  # parameters per grain
