@@ -522,10 +522,10 @@ def solve_frame(
     own = not isinstance(executor, Executor)
     runner = make_executor(executor)
     try:
-        job = FrameJob.of(image, sat, grains, contacts, scene, keep_model, runner)
         levels = None if gain is None or background is None else (gain, background)
         sigma = background_noise(image, grains["x_px"], grains["y_px"], grains["r_px"],
                                  floor=quantisation_noise(bit_depth), censored=True)
+        job = FrameJob.of(image, sat, grains, contacts, scene, keep_model, runner, sigma)
         cal = _calibrate(job, opts, levels, calibration_grains, bit_depth, sigma)
         if not cal.rescue:
             opts = dataclasses.replace(opts, rescue_rounds=0)

@@ -31,6 +31,7 @@ import numpy as np
 
 from photoforce import photoelastic as pe
 from photoforce.config import Scene
+from photoforce.solve.calibrate import level_noise
 from photoforce.solve.model import GrainModel, GrainProblem, one_fringe_force
 from photoforce.solve.optimise import LMResult, levenberg_marquardt
 from photoforce.solve.options import SolveOptions, solve_options
@@ -142,6 +143,7 @@ def solve_grain(
     start: tuple[np.ndarray, np.ndarray] | None = None,
     photometry: Photometry | None = None,
     level_prior: tuple[np.ndarray, np.ndarray] | None = None,
+    noise: float | None = None,
 ) -> GrainFit:
     """Fit the contact forces (N) of one grain at (x_px, y_px), radius r_px, in ``image``.
 
@@ -181,6 +183,10 @@ def solve_grain(
         With ``photometry.illumination``: (mean, weight) of rows that pull (gain,
         background, g_x, g_y) towards the frame's light field
         (:class:`~photoforce.solve.model.GrainProblem`).
+    noise : float, optional
+        The image's pixel noise σ (fractions of full scale, as recorded): a patch noisier
+        than the gradient map's start bears is smoothed for it
+        (:func:`~photoforce.solve.start.map_smoothing`). None: not known, not smoothed.
 
     Returns
     -------
@@ -200,8 +206,11 @@ def solve_grain(
                                  scene.frictionless)]
         return finish_fit(_fit_from(fitting, starts), fitting)
     linear = linearise(fitting.patch, fitting.photometry.gamma)
+    # the noise per block of a binned patch: σ over the block side
+    ratio = 0.0 if noise is None else level_noise(noise, *fitting.levels,
+                                                  fitting.photometry.gamma) / fitting.binning
     gmap, gmap_fit = gradient_start(linear, fitting.cx, fitting.cy, r_px, beta, scene, opts,
-                                    fitting.levels, scene.frictionless)
+                                    fitting.levels, scene.frictionless, noise=ratio)
     starts = [balanced_start(gmap_fit, beta, scene.friction, scene.frictionless)]
     if opts.restarts > 1:  # minima of a scale scan along the start
         starts += scale_scan(fitting.rough.model, fitting.rough.data, starts[0],

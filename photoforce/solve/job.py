@@ -81,7 +81,7 @@ class GrainTask:
         Cut by a wall or the border.
     offset : tuple of int
         (row, col) of the patch in the frame.
-    scene, options, gain, background, keep_model, start, photometry, level_prior
+    scene, options, gain, background, keep_model, start, photometry, level_prior, noise
         As for :func:`photoforce.solve.grain.solve_grain`.
     """
 
@@ -101,6 +101,7 @@ class GrainTask:
     start: tuple[np.ndarray, np.ndarray] | None = None
     photometry: Photometry = field(default_factory=Photometry)
     level_prior: tuple[np.ndarray, np.ndarray] | None = None
+    noise: float | None = None
 
     def arguments(self) -> dict:
         """The keywords of :func:`~photoforce.solve.grain.solve_grain` (and of
@@ -113,7 +114,7 @@ class GrainTask:
 def run_task(task: GrainTask) -> GrainFit:
     """Fit one task's grain; its window is returned in frame coordinates."""
     fit = solve_grain(task.patch, task.x_px, task.y_px, task.r_px, task.beta, task.scene,
-                      start=task.start, **task.arguments())
+                      start=task.start, noise=task.noise, **task.arguments())
     if fit.window is not None:
         r0, r1, c0, c1 = fit.window
         dr, dc = task.offset
@@ -126,7 +127,9 @@ class FrameJob:
     """A frame's fixed inputs, which cut grain tasks and run them.
 
     ``rows``: each grain's directed rows of ``contacts`` (positions); ``beta``: the
-    contacts' angles (rad); the frame's model is an argument of :meth:`tasks`, never state.
+    contacts' angles (rad); ``noise``: the image's pixel noise (fractions of full scale,
+    as recorded; None: unknown) for every task; the frame's model is an argument of
+    :meth:`tasks`, never state.
     """
 
     image: np.ndarray
@@ -138,14 +141,17 @@ class FrameJob:
     scene: Scene
     keep_model: bool
     runner: Executor
+    noise: float | None = None
 
     @classmethod
-    def of(cls, image, saturated, grains, contacts, scene, keep_model, runner) -> FrameJob:
+    def of(cls, image, saturated, grains, contacts, scene, keep_model, runner,
+           noise=None) -> FrameJob:
         """The job of a frame (``contacts`` with a fresh 0…n−1 index)."""
         rows_of = contacts.groupby("i").indices
         rows = [rows_of.get(gid, np.array([], int)) for gid in grains["id"]]
         beta = contacts["beta"].to_numpy(dtype=float)
-        return cls(image, saturated, grains, contacts, rows, beta, scene, keep_model, runner)
+        return cls(image, saturated, grains, contacts, rows, beta, scene, keep_model, runner,
+                   noise)
 
     def tasks(self, which, model: FrameModel, options: SolveOptions,
               starts=None) -> list[GrainTask]:
@@ -172,7 +178,7 @@ class FrameJob:
                 offset=(r0, c0), scene=self.scene, options=options, gain=g_start,
                 background=b_start, keep_model=self.keep_model,
                 start=None if starts is None else starts.get(g),
-                photometry=model.photometry, level_prior=prior,
+                photometry=model.photometry, level_prior=prior, noise=self.noise,
             ))
         return out
 

@@ -13,10 +13,12 @@ starts along the ray of the first.
 from __future__ import annotations
 
 import copy
+from functools import cache
 
 import numpy as np
 
 from photoforce import photoelastic as pe
+from photoforce.camera import gaussian_blur
 from photoforce.solve.model import one_fringe_force, sample_mask
 from photoforce.solve.network import balance_matrix
 from photoforce.solve.optimise import LMResult, levenberg_marquardt, project_cone
@@ -24,6 +26,12 @@ from photoforce.solve.optimise import LMResult, levenberg_marquardt, project_con
 MAP_STRIDE = 2  # the map uses every 2nd pixel row and column: it is smooth, a quarter suffices
 MAP_STEP_PX = 0.25  # half step (px) of the central differences of the bases (∇a, ∇b)
 MAP_WIDEN_PX = 1.0  # rim band and contact discs widened by a pixel: the gradient reaches one more
+MAP_NOISE = 0.04  # pixel noise (× gain) up to which the map of the patch as recorded starts well
+# (independent-renderer sweep, noise 0.04: median error 0.16 %; at 0.12 the map's start missed 4
+# of a frame's 5 calibration grains by ~30 %, from the true start all 5 fit): a noisier patch
+# is smoothed first, so that its map's gradient noise is no larger than at this noise
+MAP_SMOOTHING_PX = tuple(0.25 * k for k in range(13))  # the smoothing widths tried: 0 … 3 px
+MAP_SMOOTHING_FRACTION = 0.1  # … and at most this share of the radius
 RESCUE_FACTORS = (0.3, 0.6, 1.5)  # a contact's load rescaled by these: weaker and stiffer minima
 DISTINCT_FRINGES = 0.25  # minima closer than this (fringes, any entry) are the same start
 SCALE_SCAN_RANGE = (0.8, 1.25)  # the ray scan's scale s spans ±25 %, geometrically
@@ -255,7 +263,33 @@ def uniform_scan(gmap: GradientMap, beta, f_1, opts, d=1):
             for i in sorted(np.flatnonzero(minima), key=lambda i: cost[i])]
 
 
-def gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless):
+@cache
+def gradient_noise_gain(smoothing_px: float) -> float:
+    """Σ|∇h|² of the impulse response h of a Gaussian smoothing of σ = ``smoothing_px``
+    (``camera.gaussian_blur``) followed by central differences: the variance of the
+    squared-gradient map's noise term per unit pixel noise variance (1 unsmoothed)."""
+    delta = np.zeros((41, 41))
+    delta[20, 20] = 1.0
+    gy, gx = np.gradient(gaussian_blur(delta, smoothing_px))
+    return float((gx * gx + gy * gy).sum())
+
+
+def map_smoothing(noise: float, r_px: float) -> float:
+    """σ (px) of the Gaussian a patch is smoothed with before its gradient map: the least of
+    :data:`MAP_SMOOTHING_PX` (at most :data:`MAP_SMOOTHING_FRACTION` r) that brings the
+    map's noise, ``noise``² × :func:`gradient_noise_gain`, down to :data:`MAP_NOISE`²
+    (``noise``: the pixel noise in units of the gain; 0 below :data:`MAP_NOISE`). The map
+    models the smoothing as blur."""
+    if noise <= MAP_NOISE:
+        return 0.0
+    top = MAP_SMOOTHING_FRACTION * r_px
+    for width in MAP_SMOOTHING_PX:
+        if width >= top or noise * noise * gradient_noise_gain(width) <= MAP_NOISE**2:
+            return min(width, top)
+    return min(MAP_SMOOTHING_PX[-1], top)
+
+
+def gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless, noise=0.0):
     """The gradient map of a grain and the start it gives.
 
     :class:`GradientMap` is first fitted in f_n alone (f_t = 0: the map is weak in
@@ -269,6 +303,9 @@ def gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
     ----------
     patch, cx, cy, r_px, beta, scene, opts, levels, frictionless
         As for :class:`GradientMap`.
+    noise : float
+        The patch's pixel noise in units of the gain: above :data:`MAP_NOISE` the patch
+        is smoothed first (:func:`map_smoothing`), the map's blur widened to match.
 
     Returns
     -------
@@ -278,6 +315,10 @@ def gradient_start(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
         The start (N), not yet balanced.
     """
     f_1 = one_fringe_force(r_px, scene)
+    smoothing = map_smoothing(noise, r_px)
+    if smoothing:
+        patch = gaussian_blur(patch, smoothing)
+        scene = scene.replace(blur_px=float(np.hypot(scene.blur_px, smoothing)))
     gmap = GradientMap(patch, cx, cy, r_px, beta, scene, opts, levels, frictionless)
     if gmap.data.size <= gmap.m:
         f_n = np.full(beta.size, f_1)
