@@ -61,6 +61,9 @@ from photoforce.tables import check_contacts, check_grains
 
 RESPONSE_QUANTILE = 25  # % of the calibration grains: responses compared on their best fits
 RESOLVE_ROUNDS = 3  # unresolved calibration grains replaced by the next by G² this often
+RESCUE_PROBES = 3  # poor calibration fits whose rescue decides whether the frame rescues: on a
+# noise-free 24-disk frame the one probe (the most fringes) could not be rescued, the frame
+# ran without the rescue, and a grain that it fits exactly was refused (3 of 38 contacts)
 
 
 @dataclass(frozen=True)
@@ -130,10 +133,11 @@ class _Calibrator:
         badly: its calibration must not rest on wrong branches), those above it are
         fitted again with ``rescue``'s rescue.
 
-        The first of them (the most fringes) is the probe: only if its rescue lowers its
-        cost by :data:`~photoforce.solve.grain.RESCUE_GAIN` are the others rescued.
-        ``rescued`` records the probe's outcome (None: no rescue was tried), so that a
-        frame whose fits cannot reach their limit fails fast.
+        The first :data:`RESCUE_PROBES` of them (the most fringes) are the probes: only if
+        the rescue lowers the cost of one of them by
+        :data:`~photoforce.solve.grain.RESCUE_GAIN` are the others rescued. ``rescued``
+        records the probes' outcome (None: no rescue was tried), so that a frame whose
+        fits cannot reach their limit fails fast.
         """
         fits = self.job.fit(self.job.tasks(self.order, model, self.quick))
         seen = [f.misfit for f in fits if f.theta is not None]
@@ -141,14 +145,14 @@ class _Calibrator:
         poor = [k for k, f in enumerate(fits) if f.theta is not None and f.misfit > top]
         if not (poor and rescue.rescue_rounds and np.median(seen) > top):
             return fits
-        for batch in (poor[:1], poor[1:]):
+        for batch in (poor[:RESCUE_PROBES], poor[RESCUE_PROBES:]):
             again = self.job.fit(self.job.tasks(self.order[batch], model, rescue))
             better = [new.cost < (1.0 - RESCUE_GAIN) * fits[k].cost
                       for k, new in zip(batch, again, strict=True)]
             for k, new, ok in zip(batch, again, better, strict=True):
                 fits[k] = new if ok else fits[k]
-            if batch and batch[0] == poor[0]:
-                self.rescued = bool(better[0])
+            if self.rescued is None:
+                self.rescued = any(better)
             if not self.rescued:
                 break
         return fits
