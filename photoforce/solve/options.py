@@ -138,10 +138,12 @@ class SolveOptions:
     gamma: float | None = None
 
 
-#: The named trade-offs of time against accuracy (a scene's ``[solve] preset``).
+#: The named trade-offs of time against accuracy (a scene's ``[solve] preset``). ``fast``
+#: keeps balanced's two rescue starts per stage: with one, a grain of a noise-free race frame
+#: that balanced solves was refused (3 of 38 contacts), for 13 % less CPU on that frame.
 PRESETS = {
     "fast": SolveOptions(max_iter=8, ftol=1e-4, coarse_ftol=1e-2, start_levels=12, start_iter=10,
-                         rescue_rounds=1, rescue_keep=1, network_rounds=0),
+                         rescue_rounds=1, network_rounds=0),
     "balanced": SolveOptions(),
     "accurate": SolveOptions(max_pixels=30000, rim_px=1.0, contact_px=2.5, contact_frac=0.08,
                              balance_weight=0.05),
