@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 
 MAD_TO_SIGMA = 1.4826
+"""Standard deviation of a normal distribution per unit of its median absolute deviation."""
 CLIPPED_SHARE = 0.02  # pixels at black or full scale beyond this share: the noise is censored
 ONE_SIGMA_LOW = 0.15866  # Φ(−1): a normal's share below μ − σ
-"""Standard deviation of a normal distribution per unit of its median absolute deviation."""
 
 
 def as_float_image(image: np.ndarray) -> np.ndarray:

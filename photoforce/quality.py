@@ -54,6 +54,14 @@ def residual_over_noise(grains: pd.DataFrame, noise: float) -> pd.Series:
     return pd.Series(ratio, index=grains["id"].to_numpy())
 
 
+def frame_error_scale(grains: pd.DataFrame) -> float:
+    """The frame's ``error_scale`` as the grain table holds it (one value for every row;
+    :func:`photoforce.solve.assemble.error_scale`), NaN for a table without it."""
+    if "error_scale" not in grains or not len(grains):
+        return float("nan")
+    return float(grains["error_scale"].iloc[0])
+
+
 def two_sided(contacts: pd.DataFrame) -> pd.DataFrame:
     """Each grain–grain contact fitted from both sides: the two own-fit forces compared.
 
@@ -144,6 +152,5 @@ def frame_quality(grains: pd.DataFrame, contacts: pd.DataFrame, noise: float) ->
         "torque_median": float(balance["net_torque"].median()) if len(balance) else
         float("nan"),
         "rank_agreement": rank_agreement(contacts),
-        "error_scale": float(grains["error_scale"].iloc[0]) if "error_scale" in grains and len(
-            grains) else float("nan"),
+        "error_scale": frame_error_scale(grains),
     }

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from photoforce import truth
+from photoforce import quality, truth
 from photoforce.api import reduce_frame
 from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
@@ -96,7 +96,7 @@ def case(n_grains: int, noise: float, fringes: float, friction: float, radius: f
                 "poor_fit|not_converged|ill_conditioned").mean()),
             "wrong_unflagged": int((errors > WRONG).sum()),
             "wrong_beyond_errors": int(((off > WRONG) & (z > BEYOND)).sum()),
-            "error_scale": float(result.grains["error_scale"].iloc[0]),
+            "error_scale": quality.frame_error_scale(result.grains),
             "z_median": float(np.median(z)) if z.size else float("nan")}
 
 

@@ -14,7 +14,12 @@ import pandas as pd
 
 from photoforce.api import RIM_BAND_PX, fit_images
 from photoforce.config import Scene
-from photoforce.quality import own_imbalance, residual_over_noise, two_sided
+from photoforce.quality import (
+    frame_error_scale,
+    own_imbalance,
+    residual_over_noise,
+    two_sided,
+)
 from photoforce.report import figures, quality
 from photoforce.report.data import FrameOutput, RunOutput
 from photoforce.report.page import esc, facts, figure, number, row, section, table
@@ -216,8 +221,7 @@ def frame_section(k: int, frame: FrameOutput, scene: Scene, figs: Figures) -> tu
               f"{np.percentile(sides, 95):.3g} ({len(sides)})"),
              ("error scale: the forces' errors over the fits' noise-only errors, from the "
               "two sides of each contact",
-              number(float(grains["error_scale"].iloc[0]), ".3g")
-              if "error_scale" in grains and len(grains) else "–")]
+              number(frame_error_scale(grains), ".3g"))]
     png = figs.draw(f"{frame.name}: force network", figures.force_network,
                     image.fringe if image is not None else None, grains, contacts,
                     frame.walls_px)
