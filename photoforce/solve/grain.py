@@ -17,7 +17,9 @@
   ``misfit``·gain, the rescue supplies other starts and the best fit is kept; one
   still above is flagged ``poor_fit``. A stiff grain (fringes finer than
   :data:`~photoforce.solve.result.NYQUIST` on more than :data:`STIFF_SHARE` of its
-  pixels, where the gradient map aliases) gets every rescue stage whatever its misfit.
+  pixels, where the gradient map aliases) gets every rescue stage whatever its misfit,
+  and, if its fit would be trusted (misfit within ``misfit``), a search over joint
+  moves of two contacts (:func:`_pair_search`), with or without the rescue.
 - **Verdict.** Errors, flags and the quadratic model of the misfit that the network
   reconciles: :func:`photoforce.solve.result.finish_fit`; the patch and its fitted
   pixels: :func:`photoforce.solve.patch.prepare_patch`.
@@ -42,6 +44,7 @@ from photoforce.solve.start import (
     admitted_balance,
     balanced_start,
     gradient_start,
+    pair_starts,
     rescue_starts,
     scale_scan,
 )
@@ -54,6 +57,7 @@ RESCUE_GAIN = 0.01  # a rescue start is polished only if it lowers the cost by t
 MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): stays positive
 STIFF_SHARE = 0.25  # on this share already the gradient map aliases: the rescue runs whatever
 # the misfit (a fit half a fringe off per contact stays below the poor-fit limit)
+PAIR_ROUNDS = 2  # rounds of the pair search of a stiff fit (each from the best so far)
 
 
 @dataclass(frozen=True)
@@ -216,14 +220,21 @@ def solve_grain(
         starts += scale_scan(fitting.rough.model, fitting.rough.data, starts[0],
                              fitting.levels, opts)[: opts.restarts - 1]
     best = _fit_from(fitting, starts)
-    stiff = unresolved_share(fitting.problem, best.p) > STIFF_SHARE  # every rescue stage runs
+    share = unresolved_share(fitting.problem, best.p)
+    stiff = share > STIFF_SHARE  # every rescue stage runs
     if opts.rescue_rounds and (stiff or fitting.problem.misfit(best) > opts.misfit):
         for rescue in rescue_starts(gmap, gmap_fit, beta, r_px, scene, opts, scene.frictionless):
             if rescue:
                 best = min(best, _fit_from(fitting, rescue, beat=best), key=lambda run: run.cost)
             if not stiff and fitting.problem.misfit(best) <= opts.misfit:
                 break
-    return finish_fit(best, fitting)
+        share = unresolved_share(fitting.problem, best.p)
+    # a stiff fit that would be trusted (the rescue's, too: from a zero start on 12 fringes)
+    if share > STIFF_SHARE and fitting.problem.misfit(best) <= opts.misfit:
+        found = _pair_search(fitting, best)
+        if found is not best:
+            best, share = found, None
+    return finish_fit(best, fitting, share)
 
 
 def grain_fitting(image, x_px, y_px, r_px, beta, scene: Scene, *, options=None, gain=None,
@@ -336,6 +347,24 @@ def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None) -> LM
         if best.cost - _prior_cost(fitting.rough, best) >= (1.0 - RESCUE_GAIN) * (r @ r):
             return LMResult(best.p, np.inf, best.residual, best.jacobian, False)
     return fitting.run(fitting.problem, best.p, opts.max_iter, opts.ftol)
+
+
+def _pair_search(fitting: GrainFitting, best: LMResult) -> LMResult:
+    """A stiff fit moved jointly on pairs of contacts (:func:`pair_starts`), up to
+    :data:`PAIR_ROUNDS` rounds while a round lowers the cost; each round's starts are
+    screened on the pixel-centre model and only one that beats ``best`` there is
+    polished (:func:`_fit_from`)."""
+    scene = fitting.scene
+    for _ in range(PAIR_ROUNDS):
+        starts = pair_starts(best.p[: fitting.problem.m], fitting.beta, fitting.r_px, scene,
+                             scene.frictionless)
+        if not starts:
+            break
+        run = _fit_from(fitting, starts, beat=best)
+        if run.cost >= best.cost:
+            break
+        best = run
+    return best
 
 
 def _prior_cost(problem: GrainProblem, run: LMResult) -> float:

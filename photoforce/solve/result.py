@@ -161,8 +161,11 @@ def load_fringes(theta: np.ndarray, fitting: GrainFitting) -> float:
     return float(np.sum(np.abs(f_n))) / 2 / one_fringe_force(fitting.r_px, fitting.scene)
 
 
-def finish_fit(run: LMResult, fitting: GrainFitting) -> GrainFit:
-    """Errors, condition number, flags and the quadratic model of the pixel misfit at the fit."""
+def finish_fit(run: LMResult, fitting: GrainFitting, share: float | None = None) -> GrainFit:
+    """Errors, condition number, flags and the quadratic model of the pixel misfit at the fit.
+
+    ``share``: :func:`unresolved_share` at the fit where the caller has it (else computed).
+    """
     problem, opts = fitting.problem, fitting.opts
     n, m, k = problem.data.size, problem.m, fitting.beta.size
     n_bal = problem.balance.shape[0]
@@ -197,7 +200,9 @@ def finish_fit(run: LMResult, fitting: GrainFitting) -> GrainFit:
     flags = []
     # fringes mostly finer than the pixels: trusted only if it reproduces the image to the
     # least limit a frame's noise gives (a branch a few fringes off leaves more)
-    unresolved = (unresolved_share(problem, run.p) > UNRESOLVED_SHARE
+    if share is None:
+        share = unresolved_share(problem, run.p)
+    unresolved = (share > UNRESOLVED_SHARE
                   and misfit > opts.misfit_floor)
     unbalanced = own_imbalance(theta, fitting) > MAX_OWN_IMBALANCE
     residual_fringes = _residual_fringes(run.p[m:problem.n_basis], fitting.scene)

@@ -7,7 +7,8 @@ fringe: a scan of uniform loads, then LM in f_n alone, then in (f_n, f_t), give 
 contact's load to a few tenths of a fringe (:func:`gradient_start`). When the
 intensity fit from there fails, :func:`rescue_starts` offers other minima of the map
 (one-contact scans and per-contact rescalings); :func:`scale_scan` gives further
-starts along the ray of the first.
+starts along the ray of the first; :func:`pair_starts` joint moves of two contacts
+from a stiff fit.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ RESCUE_FACTORS = (0.3, 0.6, 1.5)  # a contact's load rescaled by these: weaker a
 DISTINCT_FRINGES = 0.25  # minima closer than this (fringes, any entry) are the same start
 SCALE_SCAN_RANGE = (0.8, 1.25)  # the ray scan's scale s spans ±25 %, geometrically
 SCALE_SCAN_SELF = 0.03  # minima with |ln s| below this are the start itself
+PAIR_STEP_FRINGES = 0.5  # the pair search moves two contacts' normal loads by half a fringe each
 
 
 class GradientMap:
@@ -402,6 +404,47 @@ def rescue_starts(gmap, first, beta, r_px, scene, opts, frictionless):
                 trial[c * d:(c + 1) * d] *= factor
                 found.append(fit_map(gmap, trial, scene, opts, frictionless))
     yield best_new()
+
+
+def pair_starts(theta, beta, r_px, scene, frictionless) -> list[np.ndarray]:
+    """Starts θ (N) half a fringe off a stiff fit on two contacts at once.
+
+    Past ~10 fringes a fit can sit in a minimum where two contacts' loads are both off
+    by a few tenths of a fringe: a one-contact move (the rescue's rescalings) raises
+    the misfit either way, a joint move reaches the right minimum (a 12-fringe
+    frictional grain: 0.4 fringe on two contacts 54° apart, cost 3.35 → 2.60, force
+    errors 7 % → 0.7 %). For every pair of contacts, the four sign combinations of
+    ±:data:`PAIR_STEP_FRINGES` × f_1 on their normal loads, balanced.
+
+    Parameters
+    ----------
+    theta : numpy.ndarray
+        The fit's forces (N), packed as the LM's θ.
+    beta : numpy.ndarray
+        Contact angles (rad).
+    r_px : float
+        Radius (px): f_1, the load of one fringe at the diameter.
+    scene : Scene
+        Friction and the fringe value.
+    frictionless : bool
+        θ holds f_n only.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        2·k·(k − 1) starts for k contacts (none for one).
+    """
+    d = 1 if frictionless else 2
+    step = PAIR_STEP_FRINGES * one_fringe_force(r_px, scene)
+    starts = []
+    for a in range(beta.size):
+        for b in range(a + 1, beta.size):
+            for sign_a, sign_b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                trial = np.array(theta, dtype=float)
+                trial[a * d] += sign_a * step
+                trial[b * d] += sign_b * step
+                starts.append(balanced_start(trial, beta, scene.friction, frictionless))
+    return starts
 
 
 def scale_scan(model, data, theta, levels, opts):
