@@ -133,7 +133,7 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
             # the linear model's decrease: below the tolerance, no trial can do better
             if -(2.0 * step @ grad + step @ hess @ step) <= ftol * cost:
                 return LMResult(p, cost, r, j, True)
-            r_new = problem(trial, jac=False)[0]  # the Jacobian only for a step taken
+            r_new, j_new = problem(trial)  # most trials are taken: their Jacobian at once
             cost_new = r_new @ r_new
             if cost_new < cost:
                 lam = max(lam / DAMPING_DOWN, DAMPING_MIN)
@@ -142,8 +142,7 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
             if lam > DAMPING_MAX:
                 return LMResult(p, cost, r, j, True)
         decrease = cost - cost_new
-        p, cost = trial, cost_new
-        r, j = problem(p)
+        p, cost, r, j = trial, cost_new, r_new, j_new
         if decrease <= ftol * cost:
             return LMResult(p, cost, r, j, True)
     return LMResult(p, cost, r, j, False)

@@ -219,8 +219,7 @@ def finish_fit(run: LMResult, fitting: GrainFitting, share: float | None = None)
         flags.append("not_converged")
     if cond > opts.max_cond:
         flags.append("ill_conditioned")
-    model = problem.pixels(run.p, jac=False)[0]
-    recorded = encode(model, fitting.photometry.gamma)
+    recorded = encode(problem.data + r_pix, fitting.photometry.gamma)  # the model's pixels
     model_patch = None
     if fitting.keep_model:
         shape = problem.model.shape
