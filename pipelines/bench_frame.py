@@ -1,7 +1,7 @@
 """Benchmark: whole frames through ``run_folder`` (what users run), detection to stress.
 
     python pipelines/bench_frame.py [--executor processes:2] [--sizes 1228]
-                                    [--baseline DIR] [--out out/bench_frame.json]
+                                    [--baseline DIR [--repeats 2]] [--out out/bench_frame.json]
 
 Renders walled frictional packings (bidisperse, ratio 1.4, μ = 0.5, mean 1.5
 fringes, realistic 8-bit camera; the default 1228 disks make a 2240²-class
@@ -12,9 +12,13 @@ stage's share from the store. Errors against the truth are *vector* errors
 |f − f_true| / |f_true| of the solved contacts above 0.1 of the median load
 (``photoforce.truth.compare_forces``); the share of those contacts left unsolved
 is reported apart. ``--sizes 100,300,1000,3000`` prints seconds per grain
-against N (cost linear in the work means a flat column). ``--baseline DIR`` runs
-the same frames, in the same process order, with the photoforce found in
-``DIR`` (e.g. ``git worktree add /tmp/base <rev>``) and prints the same-run ratio.
+against N (cost linear in the work means a flat column). ``--baseline DIR`` times
+the same frames with the photoforce found in ``DIR`` (e.g. ``git worktree add
+/tmp/base <rev>``) and with this checkout, each in a fresh process as the CLI runs,
+interleaved ``--repeats`` times, and prints the ratio of their medians: timed in
+this process, after rendering, the same code ran 10 % slower than in a fresh one
+(19.3 s against 17.5 s for the 1228-disk frame), which biased the old in-process
+against subprocess ratio.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from photoforce.pipeline import run_folder
 from photoforce.store import read_store
 from photoforce.synth import render_frame, write_frame
 
+HERE = Path(__file__).resolve().parents[1]  # this checkout
 PX_PER_GRAIN = 2240 / np.sqrt(1228)  # frame side per √N: the default frame's density
 BASELINE_RUN = """
 import sys, time
@@ -100,10 +105,10 @@ def measure(folder: Path, scene: Scene, executor: str) -> dict:
     }
 
 
-def baseline(folder: Path, directory: Path, executor: str) -> float:
-    """Wall seconds of run_folder with the photoforce in ``directory`` (a subprocess)."""
+def fresh_wall(folder: Path, directory: Path, executor: str, tag: str) -> float:
+    """Wall seconds of run_folder with the photoforce in ``directory``, in a fresh process."""
     env = {**os.environ, "PYTHONPATH": str(directory)}
-    out = folder.parent / f"{folder.name}_baseline"
+    out = folder.parent / f"{folder.name}_{tag}"
     done = subprocess.run([sys.executable, "-c", BASELINE_RUN, str(folder), str(out), executor],
                           env=env, capture_output=True, text=True, check=True)
     return float(done.stdout.strip().splitlines()[-1])
@@ -115,6 +120,8 @@ def main() -> None:
     parser.add_argument("--preset", default="balanced")
     parser.add_argument("--sizes", default="1228", help="comma-separated disk counts")
     parser.add_argument("--baseline", type=Path, help="a checkout of the code to compare with")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="interleaved fresh-process runs of each code (with --baseline)")
     parser.add_argument("--out", default="out/bench_frame.json", type=Path)
     args = parser.parse_args()
     rows = []
@@ -124,13 +131,19 @@ def main() -> None:
             scene = make_folder(n, folder, args.preset)
             row = {"n": n, **measure(folder, scene, args.executor)}
             if args.baseline:
-                row["baseline_wall_seconds"] = baseline(folder, args.baseline, args.executor)
-                row["ratio_to_baseline"] = row["wall_seconds"] / row["baseline_wall_seconds"]
+                pairs = [(fresh_wall(folder, HERE, args.executor, "this"),
+                          fresh_wall(folder, args.baseline, args.executor, "baseline"))
+                         for _ in range(max(args.repeats, 1))]
+                row["fresh_wall_seconds"] = float(np.median([a for a, _ in pairs]))
+                row["baseline_wall_seconds"] = float(np.median([b for _, b in pairs]))
+                row["fresh_pairs"] = pairs
+                row["ratio_to_baseline"] = (row["fresh_wall_seconds"]
+                                            / row["baseline_wall_seconds"])
             rows.append(row)
     print(f"whole frames through run_folder, {args.executor}, preset {args.preset}")
     print(f"{'disks':>6} {'wall s':>8} {'s/grain':>8} {'detect':>7} {'contacts':>8} {'solve':>7} "
           f"{'stress':>7} {'unsolved':>8} {'median':>8} {'p95':>8}" +
-          (f" {'baseline':>9} {'ratio':>6}" if args.baseline else ""))
+          (f" {'fresh':>7} {'baseline':>9} {'ratio':>6}" if args.baseline else ""))
     for r in rows:
         st = r["stage_seconds"]
         line = (f"{r['n']:6d} {r['wall_seconds']:8.2f} {r['seconds_per_grain']:8.4f} "
@@ -138,7 +151,8 @@ def main() -> None:
                 f"{st['stress']:7.2f} {r['unsolved_fraction']:8.2%} "
                 f"{r['median_vector_error']:8.3%} {r['p95_vector_error']:8.3%}")
         if args.baseline:
-            line += f" {r['baseline_wall_seconds']:9.2f} {r['ratio_to_baseline']:6.2f}"
+            line += (f" {r['fresh_wall_seconds']:7.2f} {r['baseline_wall_seconds']:9.2f} "
+                     f"{r['ratio_to_baseline']:6.2f}")
         print(line)
     if len({r["n"] for r in rows}) > 1:
         per_grain = [r["seconds_per_grain"] for r in rows]

@@ -79,7 +79,7 @@ def project_cone(theta: np.ndarray, mu: float, frictionless: bool) -> np.ndarray
 
 
 def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, max_iter: int,
-                        ftol: float, bound=None) -> LMResult:
+                        ftol: float, bound=None, trial_jacobian: bool = True) -> LMResult:
     """Minimise Σ r² from ``p`` by LM, every trial projected onto the friction cone.
 
     Parameters
@@ -100,6 +100,11 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
     bound : callable, optional
         ``bound(p) -> p``: the feasible point of the entries after the forces, applied
         to every trial after the cone.
+    trial_jacobian : bool
+        Evaluate each trial with its Jacobian (one evaluation per step taken: cheaper
+        where most trials are taken, as in the grains' pixel fits, 13 % rejected), or
+        the residual alone and the Jacobian once a trial is taken (where many are
+        rejected and the Jacobian is dear: the gradient map, 31 %).
 
     Returns
     -------
@@ -133,7 +138,7 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
             # the linear model's decrease: below the tolerance, no trial can do better
             if -(2.0 * step @ grad + step @ hess @ step) <= ftol * cost:
                 return LMResult(p, cost, r, j, True)
-            r_new, j_new = problem(trial)  # most trials are taken: their Jacobian at once
+            r_new, j_new = problem(trial, jac=trial_jacobian)
             cost_new = r_new @ r_new
             if cost_new < cost:
                 lam = max(lam / DAMPING_DOWN, DAMPING_MIN)
@@ -142,7 +147,8 @@ def levenberg_marquardt(problem, p: np.ndarray, mu: float, frictionless: bool, m
             if lam > DAMPING_MAX:
                 return LMResult(p, cost, r, j, True)
         decrease = cost - cost_new
-        p, cost, r, j = trial, cost_new, r_new, j_new
+        p, cost = trial, cost_new
+        r, j = (r_new, j_new) if trial_jacobian else problem(p)
         if decrease <= ftol * cost:
             return LMResult(p, cost, r, j, True)
     return LMResult(p, cost, r, j, False)

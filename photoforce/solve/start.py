@@ -231,7 +231,8 @@ def start_scales(opts) -> np.ndarray:
 def fit_map(gmap: GradientMap, theta, scene, opts, frictionless) -> LMResult:
     """The gradient map's LM fit from θ (N): ``opts.start_iter`` iterations, ``start_ftol``."""
     return levenberg_marquardt(gmap, theta, scene.friction, frictionless,
-                               min(opts.max_iter, opts.start_iter), opts.start_ftol)
+                               min(opts.max_iter, opts.start_iter), opts.start_ftol,
+                               trial_jacobian=False)
 
 
 def uniform_scan(gmap: GradientMap, beta, f_1, opts, d=1):
