@@ -157,6 +157,26 @@ class _Calibrator:
                 break
         return fits
 
+    def reprobe(self, model: FrameModel, fits: list[GrainFit], rescue: SolveOptions) -> bool:
+        """The probes' verdict again under the frame's calibrated ``model`` (``fits``: the
+        calibration fits under its terms): True if the rescue lowers the pixel misfit of one
+        of the first :data:`RESCUE_PROBES` poor fits by
+        :data:`~photoforce.solve.grain.RESCUE_GAIN`, or none is poor.
+
+        The first probes ran under the first model (no terms): on a frame its terms then
+        describe (leak, bandwidth, illumination of the peer race's mismatch frames) no
+        rescue could succeed there, and the frame ran without it, refusing a grain that the
+        rescue fits exactly under the frame's terms (misfit 0.55 → 0.016).
+        """
+        top = misfit_cap(rescue.misfit, self.noise(model, fits))
+        poor = [k for k, f in enumerate(fits)
+                if f.theta is not None and f.misfit > top][:RESCUE_PROBES]
+        if not poor:
+            return True
+        again = self.job.fit(self.job.tasks(self.order[poor], model, rescue))
+        return any(new.theta is not None and new.misfit < (1.0 - RESCUE_GAIN) * fits[k].misfit
+                   for k, new in zip(poor, again, strict=True))
+
     def resolved(self, model: FrameModel, fits: list[GrainFit],
                  spares: np.ndarray) -> list[GrainFit]:
         """The calibration without grains whose fits are missing, poor or ``unresolved``.
@@ -263,6 +283,8 @@ def _calibrate(job: FrameJob, opts: SolveOptions, levels, count: int,
                                quantisation_noise(bit_depth), _first_photometry(opts))
     model = _with_priors(job, model, cal.order, fits, levels, _trusted(fits, opts), opts.leak,
                          quantisation_noise(bit_depth))
+    if cal.rescued is False and model.photometry.terms and opts.rescue_rounds:
+        cal.rescued = cal.reprobe(model, fits, opts)
     seeds = {k: (f.f_n, f.f_t) for k, f in zip(cal.order, fits, strict=True) if f.solved}
     # their noise: a first poor-fit limit; rescues that all failed here: none in the frame
     return _Calibration(model, seeds, first_limit(fits, opts, cal.noise(model, fits)),
