@@ -58,6 +58,9 @@ MIN_START_GAIN = 1e-3  # start gain of a flat patch (fractions of full scale): s
 STIFF_SHARE = 0.25  # on this share already the gradient map aliases: the rescue runs whatever
 # the misfit (a fit half a fringe off per contact stays below the poor-fit limit)
 PAIR_ROUNDS = 2  # rounds of the pair search of a stiff fit (each from the best so far)
+PAIR_SCREEN_ITER = 2  # … each screening its starts by this many LM steps (a start half a
+# fringe off raises the misfit before it relaxes: ranked by their misfit at once, the right
+# minimum's start of the 12-fringe grain was not among the best 12 of 24)
 
 
 @dataclass(frozen=True)
@@ -313,15 +316,18 @@ def _fitting(patch, cx, cy, r_px, beta, sample, scene, opts, given, window, keep
                         opts, window, keep_model, patch, cx, cy, sample, pad, binning)
 
 
-def _descend(fitting: GrainFitting, starts, ftol: float) -> LMResult:
+def _descend(fitting: GrainFitting, starts, ftol: float,
+             screen_iter: int | None = None) -> LMResult:
     """Short LM runs on the pixel-centre problem from every start, the best one continued.
 
     ``ftol``: the continuation's tolerance (looser than ``opts.ftol`` when a polish on
-    the full model follows); one start alone runs to convergence at once.
+    the full model follows); one start alone runs to convergence at once;
+    ``screen_iter``: the short runs' steps (default ``opts.screen_iter``).
     """
     opts, problem = fitting.opts, fitting.rough
     single = len(starts) == 1
-    runs = [fitting.run(problem, fitting.start(s), opts.max_iter if single else opts.screen_iter,
+    short = opts.screen_iter if screen_iter is None else screen_iter
+    runs = [fitting.run(problem, fitting.start(s), opts.max_iter if single else short,
                         ftol if single else opts.ftol) for s in starts]
     best = min(runs, key=lambda run: run.cost)
     if not best.converged:
@@ -329,19 +335,21 @@ def _descend(fitting: GrainFitting, starts, ftol: float) -> LMResult:
     return best
 
 
-def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None) -> LMResult:
+def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None,
+              screen_iter: int | None = None) -> LMResult:
     """The fit from ``starts``: screened on the pixel-centre model, polished on the full one.
 
     ``beat``: a fit already in hand (the rescue's); a start whose pixel-centre fit does
     not improve on that fit's pixel-centre misfit (by :data:`RESCUE_GAIN`) is not
     polished (its pixel-centre result is returned, never better than ``beat``): the
-    rescue of a fit that cannot succeed costs pixel-centre fits only.
+    rescue of a fit that cannot succeed costs pixel-centre fits only. ``screen_iter``: as
+    for :func:`_descend`.
     """
     opts = fitting.opts
     if not fitting.polish:
-        return _descend(fitting, starts, opts.ftol)
+        return _descend(fitting, starts, opts.ftol, screen_iter)
     # The pixel-centre fit only has to land in the full model's basin: looser tolerance.
-    best = _descend(fitting, starts, max(opts.ftol, opts.coarse_ftol))
+    best = _descend(fitting, starts, max(opts.ftol, opts.coarse_ftol), screen_iter)
     if beat is not None:
         r = fitting.rough(beat.p, jac=False)[0][: fitting.rough.data.size]
         if best.cost - _prior_cost(fitting.rough, best) >= (1.0 - RESCUE_GAIN) * (r @ r):
@@ -352,15 +360,14 @@ def _fit_from(fitting: GrainFitting, starts, beat: LMResult | None = None) -> LM
 def _pair_search(fitting: GrainFitting, best: LMResult) -> LMResult:
     """A stiff fit moved jointly on pairs of contacts (:func:`pair_starts`), up to
     :data:`PAIR_ROUNDS` rounds while a round lowers the cost; each round's starts are
-    screened on the pixel-centre model and only one that beats ``best`` there is
-    polished (:func:`_fit_from`)."""
-    scene = fitting.scene
+    screened by :data:`PAIR_SCREEN_ITER` LM steps on the pixel-centre model and only one
+    that beats ``best`` there is polished (:func:`_fit_from`)."""
+    scene, m = fitting.scene, fitting.problem.m
     for _ in range(PAIR_ROUNDS):
-        starts = pair_starts(best.p[: fitting.problem.m], fitting.beta, fitting.r_px, scene,
-                             scene.frictionless)
+        starts = pair_starts(best.p[:m], fitting.beta, fitting.r_px, scene, scene.frictionless)
         if not starts:
             break
-        run = _fit_from(fitting, starts, beat=best)
+        run = _fit_from(fitting, starts, beat=best, screen_iter=PAIR_SCREEN_ITER)
         if run.cost >= best.cost:
             break
         best = run
