@@ -94,7 +94,10 @@ Status columns:
   off fits about as well as the right one; with ``unbalanced``: the fit's own
   loads leave a net force and torque over half their sum; with ``residual``: the fit's
   residual birefringence, 0.1 fringe RMS or more, carries more fringes than its loads
-  — Σ f_n / 2 over the one-fringe force — so the loads are not told apart from it),
+  — Σ f_n / 2 over the one-fringe force — so the loads are not told apart from it; with
+  ``levels``: a dark-field fit whose bright fringe, background + gain, lies beyond 1.5 ×
+  full scale while no fitted pixel reaches 0.9 of it, so the loads trade off against
+  the gain),
   or solved with a caution
   (``not_converged``, ``ill_conditioned``).
 - grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain

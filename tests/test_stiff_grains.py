@@ -5,7 +5,8 @@ test with two contacts 0.4 fringe low (5 and 7 % off, 10 of their σ): any one-c
 move raised the misfit, a joint move of the two reached the right minimum (cost 3.35 →
 2.60). Known answer: that grain (13 fringes, four contacts) drawn alone by the
 independent renderer (``photoforce.mismatch``), fitted from starts a few tenths of a
-fringe off on two contacts, which end in such minima.
+fringe off on two contacts, which end in such minima; and, 20 % stiffer, a fit that
+the levels flag must catch.
 """
 
 import numpy as np
@@ -17,6 +18,7 @@ from photoforce.camera import Camera
 from photoforce.config import Scene, SizeClass
 from photoforce.mismatch import Effects, render_mismatch
 from photoforce.solve import grain, start
+from photoforce.solve import result as solve_result
 from photoforce.solve.model import one_fringe_force
 from photoforce.solve.photometry import Photometry
 
@@ -27,10 +29,10 @@ SCENE = Scene(meters_per_pixel=MPP, fringe_value=FS, friction=0.5, blur_px=0.7,
 PHOTOMETRY = Photometry(blur_px=0.7, contact_px=5.15, terms=("contact_width",))
 
 
-@pytest.fixture(scope="module")
-def stiff_grain():
-    theta = start.balanced_start(pe.pack_forces([8.752, 1.355, 6.166, 4.995],
-                                                [0.505, -0.256, -0.353, 0.104]),
+def _render(scale: float = 1.0):
+    """The grain alone at ``scale`` × its loads: image, fitting, true f_n and f_t."""
+    theta = start.balanced_start(scale * pe.pack_forces([8.752, 1.355, 6.166, 4.995],
+                                                        [0.505, -0.256, -0.353, 0.104]),
                                  BETA, SCENE.friction, False)
     f_n, f_t = theta[0::2], theta[1::2]
     centre = SIZE / 2
@@ -43,6 +45,26 @@ def stiff_grain():
     image = frame.fringe / 255.0
     fitting = grain.grain_fitting(image, centre, centre, R, BETA, SCENE, photometry=PHOTOMETRY)
     return image, fitting, f_n, f_t
+
+
+@pytest.fixture(scope="module")
+def stiff_grain():
+    return _render()
+
+
+def test_weak_loads_under_a_gain_beyond_full_scale_are_not_trusted():
+    """At 1.2 × the loads (16 fringes) the lone grain, its levels taken off its own
+    patch, fitted to ~zero loads under a gain of 2.3 (the patch spans 0.7): a weak
+    pattern's light goes as gain·f², and the washed-out stiff grain's blur looks like
+    one. Its bright fringe would lie at 2.8 × full scale where no pixel reaches 0.73:
+    flagged ``levels``, not passed with zero forces."""
+    image, _, f_n, _ = _render(1.2)
+    centre = SIZE / 2
+    fit = grain.solve_grain(image, centre, centre, R, BETA, SCENE, noise=0.002,
+                            photometry=PHOTOMETRY)
+    assert "levels" in fit.flag and not fit.solved
+    assert fit.background + fit.gain > solve_result.MAX_PEAK
+    assert image.max() < solve_result.UNCLIPPED
 
 
 def _errors(run, f_n, f_t):

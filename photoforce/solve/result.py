@@ -13,6 +13,10 @@
   the residual field: the loads are not separable from it, so it is flagged
   ``poor_fit,residual`` (not trusted). On a 12-fringe frictional scene without
   residual birefringence, such fits gave zero forces on four loaded contacts and passed.
+- **Levels.** A dark-field fit whose bright fringe (background + gain) lies beyond
+  :data:`MAX_PEAK` × full scale while no fitted pixel reaches :data:`UNCLIPPED` of it
+  has not measured the fringes' amplitude: weak loads under a large gain mimic a
+  washed-out stiff grain (light ∝ gain·f² there). It is flagged ``poor_fit,levels``.
 - **Report.** RMS residual, converged flag, condition number of the weighted
   Jacobian, standard errors from the Gauss–Newton covariance (noise variance from the
   residual). Grains with one contact, cut by the image border (or flagged ``edge``),
@@ -28,6 +32,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from photoforce import photoelastic as pe
 from photoforce.config import Scene
 from photoforce.solve.model import GrainProblem, one_fringe_force
 from photoforce.solve.optimise import LMResult
@@ -43,6 +48,10 @@ NYQUIST = 0.5  # fringes/px: the finest fringe spacing the pixel grid records; f
 UNRESOLVED_SHARE = 0.5  # a fit whose fringes are finer than that on more of its pixels rests
 # on aliased, blurred fringes: a branch a few fringes off fits about as well (not trusted
 # unless its misfit is below ``misfit_floor``)
+MAX_PEAK = 1.5  # a dark-field fit whose bright fringe (background + gain) is this many times …
+UNCLIPPED = 0.9  # … the full scale, where no fitted pixel reaches this share of it, has no
+# measured fringe amplitude: its loads trade off against the gain (a lone 16-fringe grain with
+# levels from its patch: zero loads, gain 2.3 on a patch of range 0.7, misfit 0.034, passed)
 MIN_RESIDUAL_FRINGES = 0.1  # a residual birefringence of this RMS fringe order or more …
 # … that carries more fringes than the loads (Σ f_n / 2 over the one-fringe force) explains
 # the grain's pattern by itself: the loads are not told apart from it (not trusted)
@@ -207,7 +216,9 @@ def finish_fit(run: LMResult, fitting: GrainFitting, share: float | None = None)
     unbalanced = own_imbalance(theta, fitting) > MAX_OWN_IMBALANCE
     residual_fringes = _residual_fringes(run.p[m:problem.n_basis], fitting.scene)
     residual = residual_fringes >= max(MIN_RESIDUAL_FRINGES, load_fringes(theta, fitting))
-    if misfit > opts.misfit or unresolved or unbalanced or residual:
+    levels = (not pe.outside_light(fitting.scene.polariscope)
+              and background + gain > MAX_PEAK and float(fitting.raw.max()) < UNCLIPPED)
+    if misfit > opts.misfit or unresolved or unbalanced or residual or levels:
         flags.append("poor_fit")
     if unresolved:
         flags.append("unresolved")
@@ -215,6 +226,8 @@ def finish_fit(run: LMResult, fitting: GrainFitting, share: float | None = None)
         flags.append("unbalanced")
     if residual:
         flags.append("residual")
+    if levels:
+        flags.append("levels")
     if not run.converged:
         flags.append("not_converged")
     if cond > opts.max_cond:
