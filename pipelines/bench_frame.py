@@ -46,7 +46,7 @@ from photoforce.synth import render_frame, write_frame
 
 HERE = Path(__file__).resolve().parents[1]  # this checkout
 PX_PER_GRAIN = 2240 / np.sqrt(1228)  # frame side per √N: the default frame's density
-BASELINE_RUN = """
+FRESH_RUN = """
 import sys, time
 from photoforce.config import load_scene
 from photoforce.executor import make_executor
@@ -109,7 +109,7 @@ def fresh_wall(folder: Path, directory: Path, executor: str, tag: str) -> float:
     """Wall seconds of run_folder with the photoforce in ``directory``, in a fresh process."""
     env = {**os.environ, "PYTHONPATH": str(directory)}
     out = folder.parent / f"{folder.name}_{tag}"
-    done = subprocess.run([sys.executable, "-c", BASELINE_RUN, str(folder), str(out), executor],
+    done = subprocess.run([sys.executable, "-c", FRESH_RUN, str(folder), str(out), executor],
                           env=env, capture_output=True, text=True, check=True)
     return float(done.stdout.strip().splitlines()[-1])
 

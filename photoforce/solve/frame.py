@@ -141,8 +141,7 @@ class _Calibrator:
         """
         fits = self.job.fit(self.job.tasks(self.order, model, self.quick))
         seen = [f.misfit for f in fits if f.theta is not None]
-        top = misfit_cap(rescue.misfit, self.noise(model, fits))
-        poor = [k for k, f in enumerate(fits) if f.theta is not None and f.misfit > top]
+        top, poor = self._poor(model, fits, rescue)
         if not (poor and rescue.rescue_rounds and np.median(seen) > top):
             return fits
         for batch in (poor[:RESCUE_PROBES], poor[RESCUE_PROBES:]):
@@ -157,6 +156,13 @@ class _Calibrator:
                 break
         return fits
 
+    def _poor(self, model: FrameModel, fits: list[GrainFit],
+              rescue: SolveOptions) -> tuple[float, list[int]]:
+        """The limit ``rescue.misfit`` beyond the image's noise, and the positions of the
+        fits above it (most fringes first)."""
+        top = misfit_cap(rescue.misfit, self.noise(model, fits))
+        return top, [k for k, f in enumerate(fits) if f.theta is not None and f.misfit > top]
+
     def reprobe(self, model: FrameModel, fits: list[GrainFit], rescue: SolveOptions) -> bool:
         """The probes' verdict again under the frame's calibrated ``model`` (``fits``: the
         calibration fits under its terms): True if the rescue lowers the pixel misfit of one
@@ -168,9 +174,7 @@ class _Calibrator:
         rescue could succeed there, and the frame ran without it, refusing a grain that the
         rescue fits exactly under the frame's terms (misfit 0.55 → 0.016).
         """
-        top = misfit_cap(rescue.misfit, self.noise(model, fits))
-        poor = [k for k, f in enumerate(fits)
-                if f.theta is not None and f.misfit > top][:RESCUE_PROBES]
+        poor = self._poor(model, fits, rescue)[1][:RESCUE_PROBES]
         if not poor:
             return True
         again = self.job.fit(self.job.tasks(self.order[poor], model, rescue))
