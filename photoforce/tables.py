@@ -97,7 +97,9 @@ Status columns:
   — Σ f_n / 2 over the one-fringe force — so the loads are not told apart from it; with
   ``levels``: a dark-field fit whose bright fringe, background + gain, lies beyond 1.5 ×
   full scale while no fitted pixel reaches 0.9 of it, so the loads trade off against
-  the gain),
+  the gain; with ``disagrees``: two or more of its grain–grain contacts are contested, the
+  neighbour's own fit of each off from this grain's by over 5 % and 3 × the frame's
+  median two-sided disagreement, ``photoforce.solve.agreement``),
   or solved with a caution
   (``not_converged``, ``ill_conditioned``).
 - grain ``stress_valid``: Σ_i is measured — every *valid* contact of the grain

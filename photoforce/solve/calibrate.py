@@ -203,11 +203,11 @@ def first_limit(fits: list[GrainFit], opts: SolveOptions, noise: float = 0.0) ->
     return misfit_limit(fits, opts, noise)
 
 
-def mark_poor(fit: GrainFit) -> GrainFit:
-    """The fit flagged ``poor_fit`` (its misfit is above the frame's limit)."""
-    if "poor_fit" in fit.flag:
-        return fit
-    return dataclasses.replace(fit, flag=",".join(["poor_fit", *filter(None, fit.flag.split(","))]))
+def mark_poor(fit: GrainFit, reason: str = "") -> GrainFit:
+    """The fit flagged ``poor_fit`` (its misfit is above the frame's limit), with
+    ``reason`` after its flags where given (why else it is not trusted)."""
+    flags = [f for f in fit.flag.split(",") if f and f != "poor_fit"]
+    return dataclasses.replace(fit, flag=",".join(["poor_fit", *flags, *filter(None, [reason])]))
 
 
 def fit_radius_offset(fit_at: FitAt, order, fits: list[GrainFit], opts: SolveOptions,

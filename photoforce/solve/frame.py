@@ -4,8 +4,9 @@
 the grains with the most fringes, :mod:`photoforce.solve.calibrate`), :func:`_main_pass`
 (every grain), :func:`_limit_refits` (the poor-fit limit lowered to the frame's noise,
 grains above it refitted with the rescue), :func:`_network_rounds` (poor fits restarted
-from their neighbours' reconciled forces), then the radius offset applied to the output
-radii and the tables assembled (:mod:`photoforce.solve.assemble`, reciprocity by
+from their neighbours' reconciled forces), the fits their neighbours contradict flagged
+(:func:`photoforce.solve.agreement.flag_contested`), then the radius offset applied to
+the output radii and the tables assembled (:mod:`photoforce.solve.assemble`, reciprocity by
 :func:`photoforce.solve.network.reconcile`). Grains run through one
 :class:`~photoforce.executor.Executor` (serial, processes, dask) with identical results.
 """
@@ -23,6 +24,7 @@ from photoforce import photoelastic as pe
 from photoforce.config import Scene
 from photoforce.contacts import background_noise
 from photoforce.executor import Executor, make_executor
+from photoforce.solve.agreement import flag_contested
 from photoforce.solve.assemble import frame_tables
 from photoforce.solve.calibrate import (
     LEAK_SIGMAS,
@@ -523,8 +525,8 @@ def solve_frame(
         Columns added: solved, flag ("" or comma-separated reasons: no_contacts,
         one_contact, edge, saturated, too_few_pixels — unsolvable; poor_fit — the fit
         does not reproduce the image (RMS residual above ``misfit``·gain, a wrong fringe
-        branch; with ``unresolved`` or ``unbalanced``, see :mod:`photoforce.tables`): its
-        forces are kept in f_n_fit but not used; not_converged,
+        branch; with ``unresolved``, ``unbalanced``, ``disagrees`` …, see
+        :mod:`photoforce.tables`): its forces are kept in f_n_fit but not used; not_converged,
         ill_conditioned — solved, use with care), residual (RMS, full-scale
         fractions), converged, cond, n_contacts, n_pixels, i0 and background (levels
         used), net_force (|ΣF| / Σ f_n after reconciliation), radius_offset_px (the
@@ -562,6 +564,7 @@ def solve_frame(
         fits = _main_pass(job, cal, opts, progress)
         fits, opts = _limit_refits(job, fits, cal, opts)
         fits = _network_rounds(job, fits, cal, opts)
+        fits = flag_contested(fits, job.rows, job.contacts, job.grains["id"])
     finally:
         if own:
             runner.close()
