@@ -351,6 +351,26 @@ def test_reconcile_weights_the_two_sides_by_their_information():
     assert np.allclose(e_n, 1 / np.sqrt(5)) and np.all(sides == 2)
 
 
+def test_two_sides_that_disagree_beyond_their_errors_widen_the_reconciled_error():
+    """Contact 0's own fits differ by 0.4 N in f_n and 0.1 N in f_t while each claims an
+    error of 0.01 N: the reconciled error is at least half the disagreement (the other
+    contacts, fitted alike from both sides, keep the scaled errors)."""
+    from photoforce.solve.job import FrameModel
+
+    fits, rows, contacts = _two_sided_fits(8, 0.0005, 0.01)
+    for fit in fits:
+        fit.information, fit.gradient = np.diag([1e4, 1e4]), np.zeros(2)
+        fit.balance_rows = np.zeros((3, 2))
+    fits[1].theta = fits[1].theta + np.array([0.4, 0.1])
+    fits[1].f_n, fits[1].f_t = fits[1].theta[:1], fits[1].theta[1:]
+    grains = pd.DataFrame({"id": np.arange(16), "x_px": 0.0, "y_px": 0.0, "r_px": 10.0})
+    _, out = solve.assemble.frame_tables(fits, grains, contacts, rows, make_scene(),
+                                         FrameModel())
+    first = out["contact_id"] == 0
+    assert np.all(out.loc[first, "f_n_err"] >= 0.2) and np.all(out.loc[first, "f_t_err"] >= 0.05)
+    assert np.all(out.loc[~first, "f_n_err"] < 0.02)
+
+
 def _two_sided_fits(n_contacts, spread, sigma, seed=0):
     """Grain pairs (2k, 2k + 1) sharing contact k, each side's own fit the true force plus
     noise of standard deviation ``spread`` per component, reporting the error ``sigma``."""

@@ -14,6 +14,7 @@ from photoforce.tables import WALL, force_vectors
 
 MIN_TWO_SIDED = 5  # contacts fitted from both sides needed to measure the errors' scale
 CHI2_MEDIAN = {1: 0.454936, 2: 2.0 * np.log(2.0)}  # median of χ² with 1 and 2 degrees of freedom
+OUTLIER_SIGMAS = 3.0  # two sides this many scaled errors apart: the force's error is half the gap
 
 
 def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFrame,
@@ -44,7 +45,8 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
         With the columns :func:`photoforce.solve.solve_frame` documents; contact
         forces reconciled over the network (:func:`photoforce.solve.network.reconcile`),
         their standard errors times the frame's :func:`error_scale` (column
-        ``error_scale`` of the grains; NaN: not measured, errors as the fits give them).
+        ``error_scale`` of the grains; NaN: not measured, errors as the fits give them),
+        and at least half the two sides' disagreement (:func:`_disagreement_floor`).
     """
     f_n, f_t, e_n, e_t, sides = reconcile(fits, rows, contacts, scene.frictionless,
                                           scene.friction)
@@ -52,7 +54,10 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     factor = 1.0 if np.isnan(scale) else scale
     c = contacts.copy()
     c["f_n"], c["f_t"], c["sides"] = f_n, f_t, sides
-    c["f_n_err"], c["f_t_err"] = e_n * factor, e_t * factor
+    floor_n, floor_t = _disagreement_floor(_solved_sides(fits, rows, contacts), factor,
+                                           c["contact_id"])
+    c["f_n_err"] = np.maximum(e_n * factor, floor_n)  # NaN (no side solved) stays NaN
+    c["f_t_err"] = e_t * factor if scene.frictionless else np.maximum(e_t * factor, floor_t)
     own_n, own_t = np.full(len(c), np.nan), np.full(len(c), np.nan)  # each grain's own fit
     for fit, rr in zip(fits, rows, strict=True):
         if fit.theta is not None:
@@ -100,6 +105,44 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     return g, c
 
 
+def _solved_sides(fits: list[GrainFit], rows: list[np.ndarray],
+                  contacts: pd.DataFrame) -> pd.DataFrame:
+    """The contacts whose two grains are both solved: one row per contact (``contact_id``,
+    ``i``, ``j``) with each side's fit (``n``, ``t``: f_n, f_t in N; ``sn``, ``st``: their
+    standard errors), suffixes ``_i`` and ``_j`` (:func:`photoforce.quality.pair_sides`)."""
+    own = np.full((len(contacts), 4), np.nan)  # each solved grain's (f_n, f_t, σ_n, σ_t)
+    for fit, rr in zip(fits, rows, strict=True):
+        if fit.solved:
+            own[rr] = np.column_stack((fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err))
+    columns = ["n", "t", "sn", "st"]
+    return pair_sides(contacts[["contact_id", "i", "j"]].assign(
+        **{k: own[:, c] for c, k in enumerate(columns)}), columns)
+
+
+def _disagreement_floor(both: pd.DataFrame, scale: float,
+                        contact_ids) -> tuple[np.ndarray, np.ndarray]:
+    """Per directed row of ``contact_ids``: the least error (N) of the reconciled f_n and
+    f_t, half the two sides' disagreement where it lies beyond :data:`OUTLIER_SIGMAS` of
+    their errors times the frame's ``scale`` (:func:`error_scale`), else 0 (and where the
+    contact was not fitted from both sides).
+
+    Two fits of one force that differ by Δ leave it uncertain by about Δ/2 whatever their
+    own errors say: where the two sides disagree far beyond them (a wrong branch on one
+    side that the two-sided test could not blame, :mod:`photoforce.solve.agreement`), the
+    reconciled error says so. Within them the scaled errors are honest already (the scale
+    is measured on these disagreements), and a floor there would overstate them."""
+    def floor(a, b, sa, sb):
+        gap = np.abs(both[a] - both[b]).to_numpy(float)
+        spread = scale * np.hypot(both[sa], both[sb]).to_numpy(float)
+        return np.where(gap > OUTLIER_SIGMAS * spread, 0.5 * gap, 0.0)  # NaN: a side unsolved
+
+    half_n = dict(zip(both["contact_id"], floor("n_i", "n_j", "sn_i", "sn_j"), strict=True))
+    half_t = dict(zip(both["contact_id"], floor("t_i", "t_j", "st_i", "st_j"), strict=True))
+    ids = np.asarray(contact_ids)
+    return (np.array([half_n.get(k, 0.0) for k in ids], dtype=float),
+            np.array([half_t.get(k, 0.0) for k in ids], dtype=float))
+
+
 def error_scale(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFrame,
                 frictionless: bool) -> float:
     """How much larger the forces' errors are than the fits' standard errors say, measured
@@ -116,13 +159,7 @@ def error_scale(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataF
     (0.91 and 0.99 after scaling; 1.18 for honest errors). An error common to both
     grains (a frame-wide scale) is not measured this way.
     """
-    own = np.full((len(contacts), 4), np.nan)  # each solved grain's (f_n, f_t, σ_n, σ_t)
-    for fit, rr in zip(fits, rows, strict=True):
-        if fit.solved:
-            own[rr] = np.column_stack((fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err))
-    columns = ["n", "t", "sn", "st"]
-    both = pair_sides(contacts[["contact_id", "i", "j"]].assign(
-        **{k: own[:, c] for c, k in enumerate(columns)}), columns)
+    both = _solved_sides(fits, rows, contacts)
     q = (both["n_i"] - both["n_j"]) ** 2 / (both["sn_i"] ** 2 + both["sn_j"] ** 2)
     if not frictionless:
         q = q + (both["t_i"] - both["t_j"]) ** 2 / (both["st_i"] ** 2 + both["st_j"] ** 2)
