@@ -56,6 +56,8 @@ Example (every key; those with a default may be left out)::
     misfit_max = 0.25           # ... and at most this beyond the image's noise (in quadrature)
     max_saturated = 0.25        # largest share of clipped pixels a fitted grain may have
     max_cond = 1.0e6            # condition number above which a fit is ill_conditioned
+    disagreement = 0.05         # a grain is flagged disagrees where two of its contacts' two
+    disagreement_spread = 3.0   #   sides differ by over this and this × the frame's median
     min_pixels = 20             # fewest fitted pixels of a grain
     rescue_rounds = 2           # rescue work of a poor fit (0: none)
     rescue_keep = 2             # starts the rescue fits per stage
@@ -141,6 +143,8 @@ SOLVE_NUMBERS = {
     "misfit_max": (float, 1e-6, 1.0),
     "max_saturated": (float, 0.0, 1.0),
     "max_cond": (float, 1.0, None),
+    "disagreement": (float, 0.0, None),
+    "disagreement_spread": (float, 1.0, None),
     "min_pixels": (int, 1, None),
     "rescue_rounds": (int, 0, None),
     "rescue_keep": (int, 1, None),

@@ -115,7 +115,7 @@ def test_a_wrong_fit_that_fits_its_pixels_is_caught_by_its_neighbours(all_depart
     flagged = grains.loc[grains["flag"].str.contains("disagrees"), "id"].tolist()
     assert flagged == [7]
     assert loaded["error"].max() < 0.05  # its contacts taken from the neighbours' fits
-    monkeypatch.setattr(agreement, "contested_grains", lambda sides: [])
+    monkeypatch.setattr(agreement, "contested_grains", lambda sides, *limits: [])
     grains, loaded = _loaded_errors(frame, contacts, scene)
     assert grains.loc[7, "solved"] and grains.loc[7, "misfit"] < 0.05  # it fits its pixels
     assert (loaded["error"] > 0.09).sum() >= 2  # … with forces 9.6 and 13.5 % off

@@ -11,12 +11,14 @@ its neighbours' fits of the same contacts 2–3 % off), so only its neighbours c
 
 A contact is *contested* when the relative disagreement of its two sides,
 |Δ(f_n, f_t)| / max(½(|f_i| + |f_j|), :data:`WEAK_LOAD` × the frame's median), exceeds
-both :data:`DISAGREEMENT_FLOOR` and :data:`DISAGREEMENT_SPREAD` × the frame's median
-disagreement. A grain with :data:`MIN_CONTESTED` or more contested contacts is blamed
-(most contested first; a blamed grain's contacts no longer count against its
-neighbours); a contested contact whose two grains are not blamed stays as the network
-reconciles it (nothing tells which side is wrong). Blamed grains are flagged
-``poor_fit,disagrees``: their contacts take their neighbours' fits.
+both the options' ``disagreement`` (5 %) and ``disagreement_spread`` (3) × the frame's
+median disagreement (:class:`~photoforce.solve.options.SolveOptions`, ``[solve]`` keys).
+A grain with :data:`MIN_CONTESTED` or more contested contacts is blamed (most contested
+first; a blamed grain's contacts no longer count against its neighbours); a contested
+contact whose two grains are not blamed stays as the network reconciles it (nothing
+tells which side is wrong; its error covers the gap, :mod:`photoforce.solve.assemble`).
+Blamed grains are flagged ``poor_fit,disagrees``: their contacts take their neighbours'
+fits.
 """
 
 from __future__ import annotations
@@ -27,17 +29,16 @@ import pandas as pd
 from photoforce.quality import two_sided
 from photoforce.solve.assemble import MIN_TWO_SIDED
 from photoforce.solve.calibrate import mark_poor
+from photoforce.solve.options import SolveOptions
 from photoforce.solve.result import GrainFit
 
-DISAGREEMENT_FLOOR = 0.05  # a contact's two sides may always differ by this (relative):
-# a 5 % disagreement leaves each side within a few per cent, the solver's promise
-DISAGREEMENT_SPREAD = 3.0  # × the frame's median disagreement: beyond it a contact is contested
 WEAK_LOAD = 0.1  # × the median load of the contacts fitted from both sides: disagreements
 # are relative to at least this (a contact near zero load has no relative error)
 MIN_CONTESTED = 2  # contested contacts that blame a grain: one tells not which side is wrong
 
 
-def contested_grains(sides: pd.DataFrame) -> list[int]:
+def contested_grains(sides: pd.DataFrame, floor: float = 0.05,
+                     spread: float = 3.0) -> list[int]:
     """Grain ids whose own fit is contradicted by their neighbours' (most contested first).
 
     Parameters
@@ -45,6 +46,9 @@ def contested_grains(sides: pd.DataFrame) -> list[int]:
     sides : pandas.DataFrame
         One row per contact fitted from both sides, as :func:`photoforce.quality.two_sided`
         returns it (``i``, ``j``, ``f_i``, ``f_j`` in N, ``disagreement``).
+    floor, spread : float
+        A contact is contested beyond ``floor`` and ``spread`` × the frame's median
+        relative disagreement (the options' ``disagreement``, ``disagreement_spread``).
 
     Returns
     -------
@@ -58,7 +62,7 @@ def contested_grains(sides: pd.DataFrame) -> list[int]:
     load = 0.5 * (sides["f_i"].to_numpy(float) + sides["f_j"].to_numpy(float))
     gap = np.where(load > 0, sides["disagreement"].to_numpy(float) * load, 0.0)  # both 0: agree
     relative = gap / np.maximum(load, WEAK_LOAD * np.median(load))
-    top = max(DISAGREEMENT_FLOOR, DISAGREEMENT_SPREAD * float(np.median(relative)))
+    top = max(floor, spread * float(np.median(relative)))
     hot = np.flatnonzero(relative > top)
     pairs = sides[["i", "j"]].to_numpy()
     blamed: list[int] = []
@@ -80,9 +84,9 @@ def contested_grains(sides: pd.DataFrame) -> list[int]:
 
 
 def flag_contested(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.DataFrame,
-                   grain_ids) -> list[GrainFit]:
-    """The fits with the solved ones that :func:`contested_grains` blames flagged
-    ``poor_fit,disagrees``.
+                   grain_ids, opts: SolveOptions) -> list[GrainFit]:
+    """The fits with the solved ones that :func:`contested_grains` blames (under ``opts``'
+    ``disagreement`` and ``disagreement_spread``) flagged ``poor_fit,disagrees``.
 
     Parameters
     ----------
@@ -94,12 +98,15 @@ def flag_contested(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.Da
         Directed contact rows (``contact_id``, ``i``, ``j``), index 0…n−1.
     grain_ids : array_like
         The grains' ids, in the order of ``fits``.
+    opts : SolveOptions
+        The frame's options.
     """
     own = np.full((len(contacts), 2), np.nan)  # the solved fits' (f_n, f_t) per row
     for fit, rr in zip(fits, rows, strict=True):
         if fit.solved:
             own[rr] = np.column_stack((fit.f_n, fit.f_t))
     table = contacts[["contact_id", "i", "j"]].assign(f_n_fit=own[:, 0], f_t_fit=own[:, 1])
-    blamed = set(contested_grains(two_sided(table)))
+    blamed = set(contested_grains(two_sided(table), opts.disagreement,
+                                  opts.disagreement_spread))
     return [mark_poor(f, "disagrees") if gid in blamed else f
             for f, gid in zip(fits, grain_ids, strict=True)]

@@ -564,7 +564,7 @@ def solve_frame(
         fits = _main_pass(job, cal, opts, progress)
         fits, opts = _limit_refits(job, fits, cal, opts)
         fits = _network_rounds(job, fits, cal, opts)
-        fits = flag_contested(fits, job.rows, job.contacts, job.grains["id"])
+        fits = flag_contested(fits, job.rows, job.contacts, job.grains["id"], opts)
     finally:
         if own:
             runner.close()

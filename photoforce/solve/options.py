@@ -84,6 +84,11 @@ class SolveOptions:
     max_cond : float
         Condition number above which a fit is flagged ``ill_conditioned`` (forces
         kept, with their errors).
+    disagreement, disagreement_spread : float
+        A contact is contested where its two sides' own fits differ (relative to its load)
+        by more than ``disagreement`` and ``disagreement_spread`` × the frame's median
+        two-sided disagreement; a grain with two contested contacts is flagged
+        ``poor_fit,disagrees`` (:mod:`photoforce.solve.agreement`).
     network_rounds : int
         Rounds in which :func:`photoforce.solve.solve_frame` refits poor_fit grains
         from their neighbours' reconciled forces.
@@ -126,6 +131,8 @@ class SolveOptions:
     max_saturated: float = 0.25
     min_pixels: int = 20
     max_cond: float = 1e6
+    disagreement: float = 0.05  # a 5 % gap leaves each side within a few %, the solver's promise
+    disagreement_spread: float = 3.0
     network_rounds: int = 2
     radius_range: float = 1.0
     response: str = "auto"
