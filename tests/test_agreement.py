@@ -119,3 +119,36 @@ def test_a_wrong_fit_that_fits_its_pixels_is_caught_by_its_neighbours(all_depart
     grains, loaded = _loaded_errors(frame, contacts, scene)
     assert grains.loc[7, "solved"] and grains.loc[7, "misfit"] < 0.05  # it fits its pixels
     assert (loaded["error"] > 0.09).sum() >= 2  # … with forces 9.6 and 13.5 % off
+
+
+@pytest.fixture(scope="module")
+def gamma_frame():
+    """``pipelines/bench_mismatch.py``'s γ 2.2 frame (24 walled disks, seed 0), with the
+    true disks and contacts."""
+    from photoforce.camera import Camera
+    from photoforce.config import Scene, SizeClass
+    from photoforce.mismatch import Effects, render_mismatch
+    from photoforce.packing import jammed_packing, packing_to_scene
+
+    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, blur_px=0.7,
+                  walls=True, size_classes=(SizeClass("small", 30.0), SizeClass("large", 42.0)))
+    pack = jammed_packing(24, 1e-3, friction=0.5, walls=True, seed=0)
+    grains, contacts, info = packing_to_scene(pack, radius_px_small=30.0, meters_per_pixel=1e-4,
+                                              fringe_value=200.0, mean_fringes=1.5)
+    frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
+                            Effects(gamma=2.2), Camera(), seed=0)
+    return frame, contacts, scene
+
+
+def test_a_wrong_branch_on_a_gamma_frame_is_caught_by_its_neighbours(gamma_frame, monkeypatch):
+    """Grain 18's fit (misfit 0.047 of the gain, under the frame's limit) carries both its
+    contacts 15 % off; its neighbours' fits of them are within 1 %."""
+    frame, contacts, scene = gamma_frame
+    grains, loaded = _loaded_errors(frame, contacts, scene)
+    flagged = grains.loc[grains["flag"].str.contains("disagrees"), "id"].tolist()
+    assert flagged == [18]
+    assert loaded["error"].max() < 0.05  # its contacts taken from the neighbours' fits
+    monkeypatch.setattr(agreement, "contested_grains", lambda sides, *limits: [])
+    grains, loaded = _loaded_errors(frame, contacts, scene)
+    assert grains.loc[18, "solved"] and grains.loc[18, "misfit"] < 0.05  # it fits its pixels
+    assert (loaded["error"] > 0.1).sum() >= 2  # … with forces 15 % off
