@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from photoforce.solve import agreement, solve_frame
+from photoforce.solve import agreement, solve_frame, solve_options
 
 
 def _sides(pairs, disagreement, load=1.0):
@@ -24,6 +24,14 @@ def _sides(pairs, disagreement, load=1.0):
                          "disagreement": np.broadcast_to(disagreement, n).astype(float)})
 
 
+LIMITS = solve_options("balanced")
+
+
+def _blamed(sides):
+    """The grains the default limits blame."""
+    return agreement.contested_grains(sides, LIMITS.disagreement, LIMITS.disagreement_spread)
+
+
 # a chain of grains 0–1–2–…–9 and a few cross links: every grain has 2–4 two-sided contacts
 PAIRS = [(k, k + 1) for k in range(9)] + [(0, 2), (3, 5), (6, 8), (1, 4), (5, 7)]
 
@@ -34,47 +42,47 @@ def _with_wrong_grain(grain, wrong=0.2, typical=0.005):
 
 @pytest.mark.parametrize("grain", [1, 4, 5, 8])
 def test_a_grain_that_disagrees_with_its_neighbours_is_blamed_and_only_it(grain):
-    assert agreement.contested_grains(_sides(PAIRS, _with_wrong_grain(grain))) == [grain]
+    assert _blamed(_sides(PAIRS, _with_wrong_grain(grain))) == [grain]
 
 
 def test_one_contested_contact_blames_neither_grain():
     disagreement = np.full(len(PAIRS), 0.005)
     disagreement[3] = 0.3  # which side is wrong, nothing tells
-    assert agreement.contested_grains(_sides(PAIRS, disagreement)) == []
+    assert _blamed(_sides(PAIRS, disagreement)) == []
 
 
 def test_two_wrong_grains_are_both_blamed_most_contested_first():
     disagreement = np.maximum(_with_wrong_grain(4, 0.3), _with_wrong_grain(8, 0.2))
-    assert agreement.contested_grains(_sides(PAIRS, disagreement)) == [4, 8]
+    assert _blamed(_sides(PAIRS, disagreement)) == [4, 8]
 
 
 def test_disagreements_within_the_floor_or_the_frames_spread_blame_nobody():
     # a frame the model describes badly: every contact 10-20 % apart, one grain's at 25 %
     rng = np.random.default_rng(1)
     spread = rng.uniform(0.1, 0.2, len(PAIRS))
-    assert agreement.contested_grains(_sides(PAIRS, np.maximum(spread, _with_wrong_grain(
+    assert _blamed(_sides(PAIRS, np.maximum(spread, _with_wrong_grain(
         4, 0.25, 0.0)))) == []
     # a well described frame where one grain is 4 % off: within the floor
-    assert agreement.contested_grains(_sides(PAIRS, _with_wrong_grain(4, 0.04, 0.001))) == []
+    assert _blamed(_sides(PAIRS, _with_wrong_grain(4, 0.04, 0.001))) == []
     # ... and 6 % off: beyond it
-    assert agreement.contested_grains(_sides(PAIRS, _with_wrong_grain(4, 0.06, 0.001))) == [4]
+    assert _blamed(_sides(PAIRS, _with_wrong_grain(4, 0.06, 0.001))) == [4]
 
 
 def test_near_zero_contacts_disagree_relative_to_the_frames_loads():
     sides = _sides(PAIRS, _with_wrong_grain(4, 1.0))  # 100 % apart, but …
     loads = np.where([4 in p for p in PAIRS], 1e-3, 1.0)  # … of a thousandth of the load
     sides["f_i"], sides["f_j"] = loads, loads
-    assert agreement.contested_grains(sides) == []
+    assert _blamed(sides) == []
 
 
 def test_a_contact_both_sides_fit_at_zero_agrees():
     sides = _sides(PAIRS, _with_wrong_grain(4, 0.2, 0.1))  # a frame whose sides differ by 10 %
     sides.loc[0, ["f_i", "f_j", "disagreement"]] = 0.0, 0.0, np.nan  # quality.two_sided's 0/0
-    assert agreement.contested_grains(sides) == []  # 20 % is within 3 × the frame's median
+    assert _blamed(sides) == []  # 20 % is within 3 × the frame's median
 
 
 def test_too_few_two_sided_contacts_say_nothing():
-    assert agreement.contested_grains(_sides(PAIRS[:4], [0.5, 0.5, 0.005, 0.005])) == []
+    assert _blamed(_sides(PAIRS[:4], [0.5, 0.5, 0.005, 0.005])) == []
 
 
 @pytest.fixture(scope="module")

@@ -37,8 +37,7 @@ WEAK_LOAD = 0.1  # × the median load of the contacts fitted from both sides: di
 MIN_CONTESTED = 2  # contested contacts that blame a grain: one tells not which side is wrong
 
 
-def contested_grains(sides: pd.DataFrame, floor: float = 0.05,
-                     spread: float = 3.0) -> list[int]:
+def contested_grains(sides: pd.DataFrame, floor: float, spread: float) -> list[int]:
     """Grain ids whose own fit is contradicted by their neighbours' (most contested first).
 
     Parameters
