@@ -131,3 +131,41 @@ def test_a_grain_with_a_spurious_contact_is_rescued_under_the_frames_terms(misma
     monkeypatch.setattr(solve_frame_module._Calibrator, "reprobe", lambda *a: False)
     without = _race_errors(mismatch_frame)  # its wall contact and one more lost
     assert (~without["solved"]).sum() >= 2
+
+
+class _StiffJob:
+    """Grains 0…n−1 whose quick fits are ``unresolved`` (a stiff frame) except ``good``."""
+
+    def __init__(self, good):
+        self.good, self.fitted = set(good), []
+
+    def tasks(self, which, model, options, starts=None):
+        return [int(g) for g in which]
+
+    def fit(self, tasks, progress=None):
+        self.fitted += tasks
+        return [_fit(0.01) if g in self.good else
+                dataclasses.replace(_fit(0.01), flag="poor_fit,unresolved") for g in tasks]
+
+
+def _resolved(job, n_grains=40, count=5):
+    opts = solve_options("balanced")
+    cal = solve_frame_module._Calibrator(job, np.arange(count), opts, opts)
+    fits = job.fit(job.tasks(np.arange(count), None, opts))
+    return cal, cal.resolved(FrameModel(), fits, np.arange(count, n_grains))
+
+
+def test_a_stiff_calibration_takes_spares_until_it_can_fit_the_radius_offset():
+    """The next grains by G² of a stiff frame are stiff too: after RESOLVE_ROUNDS rounds
+    the calibration goes on drawing spares while fewer than MIN_RADIUS_GRAINS fits are
+    trusted (one was left on an 8-fringe frame: no radius offset, 0.9 % force error)."""
+    from photoforce.solve.calibrate import MIN_RADIUS_GRAINS
+
+    deep = [24, 29, 33]  # beyond 5 + 3 rounds × 5 spares
+    cal, fits = _resolved(_StiffJob(good=deep))
+    assert sorted(cal.order.tolist()) == deep and len(fits) == MIN_RADIUS_GRAINS
+    # enough trusted early: no more rounds than RESOLVE_ROUNDS
+    job = _StiffJob(good=[0, 1, 2, 3])
+    cal, fits = _resolved(job)
+    assert len(job.fitted) == 5 + solve_frame_module.RESOLVE_ROUNDS * 1
+    assert sorted(cal.order.tolist()) == [0, 1, 2, 3]

@@ -28,6 +28,7 @@ from photoforce.solve.agreement import flag_contested
 from photoforce.solve.assemble import frame_tables
 from photoforce.solve.calibrate import (
     LEAK_SIGMAS,
+    MIN_RADIUS_GRAINS,
     RADIUS_REFIT_FTOL,
     RADIUS_REFIT_ITER,
     calibrate_levels,
@@ -62,7 +63,9 @@ from photoforce.solve.terms import (
 from photoforce.tables import check_contacts, check_grains
 
 RESPONSE_QUANTILE = 25  # % of the calibration grains: responses compared on their best fits
-RESOLVE_ROUNDS = 3  # unresolved calibration grains replaced by the next by G² this often
+RESOLVE_ROUNDS = 3  # unresolved calibration grains replaced by the next by G² this often …
+MAX_RESOLVE_ROUNDS = 12  # … and on, while fewer than MIN_RADIUS_GRAINS are trusted (a stiff
+# frame's next grains by G² are stiff too: an 8-fringe frame kept one, fitted no radius offset)
 RESCUE_PROBES = 3  # poor calibration fits whose rescue decides whether the frame rescues: on a
 # noise-free 24-disk frame the one probe (the most fringes) could not be rescued, the frame
 # ran without the rescue, and a grain that it fits exactly was refused (3 of 38 contacts)
@@ -191,14 +194,20 @@ class _Calibrator:
         stiff frame) are fitted about as well by a branch a few fringes off: such a fit
         tells nothing of the levels, the radius offset or the model terms. Each is
         replaced by the next grain by G² from ``spares`` (positions after the calibration
-        grains, best first), up to
-        :data:`RESOLVE_ROUNDS` times; so is a poor or missing fit. Those still untrusted
+        grains, best first), up to :data:`RESOLVE_ROUNDS` times, and on up to
+        :data:`MAX_RESOLVE_ROUNDS` while fewer than
+        :data:`~photoforce.solve.calibrate.MIN_RADIUS_GRAINS` are trusted (fewer fit no
+        radius offset: on an 8-fringe frictional frame one was left, the offset stayed 0
+        against the detector's 0.29 px, and the forces' median error was 0.9 %, 0.2 % with
+        it); so is a poor or missing fit. Those still untrusted
         are then left out, unless none fits: then the first choice stays (a frame the
         model does not describe is calibrated as before, and its fits say so).
         """
         order, mixed = self.order.copy(), list(fits)
-        for _ in range(RESOLVE_ROUNDS):
+        for rounds in range(MAX_RESOLVE_ROUNDS):
             bad = [k for k, f in enumerate(mixed) if _untrusted(f)]
+            if rounds >= RESOLVE_ROUNDS and len(mixed) - len(bad) >= MIN_RADIUS_GRAINS:
+                break
             take, spares = spares[:len(bad)], spares[len(bad):]
             if not len(take):
                 break
