@@ -158,7 +158,7 @@ def _resolved(job, n_grains=40, count=5):
 def test_a_stiff_calibration_takes_spares_until_it_can_fit_the_radius_offset():
     """The next grains by G² of a stiff frame are stiff too: after RESOLVE_ROUNDS rounds
     the calibration goes on drawing spares while fewer than MIN_RADIUS_GRAINS fits are
-    trusted (one was left on an 8-fringe frame: no radius offset, 0.9 % force error)."""
+    trusted (two were left on an 8-fringe frictional frame: no radius offset, 0.9 % force error)."""
     from photoforce.solve.calibrate import MIN_RADIUS_GRAINS
 
     deep = [24, 29, 33]  # beyond 5 + 3 rounds × 5 spares

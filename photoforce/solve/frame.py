@@ -197,7 +197,7 @@ class _Calibrator:
         grains, best first), up to :data:`RESOLVE_ROUNDS` times, and on up to
         :data:`MAX_RESOLVE_ROUNDS` while fewer than
         :data:`~photoforce.solve.calibrate.MIN_RADIUS_GRAINS` are trusted (fewer fit no
-        radius offset: on an 8-fringe frictional frame one was left, the offset stayed 0
+        radius offset: on an 8-fringe frictional frame two were left, the offset stayed 0
         against the detector's 0.29 px, and the forces' median error was 0.9 %, 0.2 % with
         it); so is a poor or missing fit. Those still untrusted
         are then left out, unless none fits: then the first choice stays (a frame the
