@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from photoforce.mismatch import Effects
 from photoforce.solve import agreement, solve_frame, solve_options
 
 
@@ -85,23 +86,19 @@ def test_too_few_two_sided_contacts_say_nothing():
     assert _blamed(_sides(PAIRS[:4], [0.5, 0.5, 0.005, 0.005])) == []
 
 
-@pytest.fixture(scope="module")
-def all_departures_frame():
-    """``pipelines/bench_mismatch.py``'s "all of them" frame (12 walled disks, seed 0,
-    γ 2.2, bandwidth, leak, illumination, contact width, residual birefringence, defocus,
-    JPEG), with the true disks and contacts."""
+def _mismatch_frame(n_grains, effects):
+    """``pipelines/bench_mismatch.py``'s frame of ``n_grains`` walled disks (seed 0) drawn
+    with ``effects``: (frame, true contacts, scene)."""
     from photoforce.camera import Camera
     from photoforce.config import Scene, SizeClass
-    from photoforce.mismatch import Effects, render_mismatch
+    from photoforce.mismatch import render_mismatch
     from photoforce.packing import jammed_packing, packing_to_scene
 
     scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, blur_px=0.7,
                   walls=True, size_classes=(SizeClass("small", 30.0), SizeClass("large", 42.0)))
-    pack = jammed_packing(12, 1e-3, friction=0.5, walls=True, seed=0)
+    pack = jammed_packing(n_grains, 1e-3, friction=0.5, walls=True, seed=0)
     grains, contacts, info = packing_to_scene(pack, radius_px_small=30.0, meters_per_pixel=1e-4,
                                               fringe_value=200.0, mean_fringes=1.5)
-    effects = Effects(gamma=2.2, bandwidth=0.05, leak=0.03, illumination=0.2, contact_width=4.0,
-                      residual=0.2, psf="defocus", jpeg=85)
     frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
                             effects, Camera(), seed=0)
     return frame, contacts, scene
@@ -116,47 +113,24 @@ def _loaded_errors(frame, contacts, scene):
     return g, table[(table["load"] > 0.1) & table["solved"]]
 
 
-def test_a_wrong_fit_that_fits_its_pixels_is_caught_by_its_neighbours(all_departures_frame,
-                                                                        monkeypatch):
-    frame, contacts, scene = all_departures_frame
+ALL_EFFECTS = Effects(gamma=2.2, bandwidth=0.05, leak=0.03, illumination=0.2, contact_width=4.0,
+                      residual=0.2, psf="defocus", jpeg=85)
+
+
+@pytest.mark.parametrize("n_grains, effects, wrong, off", [
+    (12, ALL_EFFECTS, 7, 0.09),  # a rescued five-contact fit: contacts 9.6 and 13.5 % off
+    (24, Effects(gamma=2.2), 18, 0.1),  # misfit 0.047 of the gain, both contacts 15 % off
+])
+def test_a_wrong_fit_that_fits_its_pixels_is_caught_by_its_neighbours(n_grains, effects, wrong,
+                                                                        off, monkeypatch):
+    """The "all of them" frame and the γ 2.2 frame: one grain's fit passes the frame's
+    limit with contacts far off while its neighbours' fits of them are within 1–3 %."""
+    frame, contacts, scene = _mismatch_frame(n_grains, effects)
     grains, loaded = _loaded_errors(frame, contacts, scene)
     flagged = grains.loc[grains["flag"].str.contains("disagrees"), "id"].tolist()
-    assert flagged == [7]
+    assert flagged == [wrong]
     assert loaded["error"].max() < 0.05  # its contacts taken from the neighbours' fits
     monkeypatch.setattr(agreement, "contested_grains", lambda sides, *limits: [])
     grains, loaded = _loaded_errors(frame, contacts, scene)
-    assert grains.loc[7, "solved"] and grains.loc[7, "misfit"] < 0.05  # it fits its pixels
-    assert (loaded["error"] > 0.09).sum() >= 2  # … with forces 9.6 and 13.5 % off
-
-
-@pytest.fixture(scope="module")
-def gamma_frame():
-    """``pipelines/bench_mismatch.py``'s γ 2.2 frame (24 walled disks, seed 0), with the
-    true disks and contacts."""
-    from photoforce.camera import Camera
-    from photoforce.config import Scene, SizeClass
-    from photoforce.mismatch import Effects, render_mismatch
-    from photoforce.packing import jammed_packing, packing_to_scene
-
-    scene = Scene(meters_per_pixel=1e-4, fringe_value=200.0, friction=0.5, blur_px=0.7,
-                  walls=True, size_classes=(SizeClass("small", 30.0), SizeClass("large", 42.0)))
-    pack = jammed_packing(24, 1e-3, friction=0.5, walls=True, seed=0)
-    grains, contacts, info = packing_to_scene(pack, radius_px_small=30.0, meters_per_pixel=1e-4,
-                                              fringe_value=200.0, mean_fringes=1.5)
-    frame = render_mismatch(grains, contacts, scene, (info["height_px"], info["width_px"]),
-                            Effects(gamma=2.2), Camera(), seed=0)
-    return frame, contacts, scene
-
-
-def test_a_wrong_branch_on_a_gamma_frame_is_caught_by_its_neighbours(gamma_frame, monkeypatch):
-    """Grain 18's fit (misfit 0.047 of the gain, under the frame's limit) carries both its
-    contacts 15 % off; its neighbours' fits of them are within 1 %."""
-    frame, contacts, scene = gamma_frame
-    grains, loaded = _loaded_errors(frame, contacts, scene)
-    flagged = grains.loc[grains["flag"].str.contains("disagrees"), "id"].tolist()
-    assert flagged == [18]
-    assert loaded["error"].max() < 0.05  # its contacts taken from the neighbours' fits
-    monkeypatch.setattr(agreement, "contested_grains", lambda sides, *limits: [])
-    grains, loaded = _loaded_errors(frame, contacts, scene)
-    assert grains.loc[18, "solved"] and grains.loc[18, "misfit"] < 0.05  # it fits its pixels
-    assert (loaded["error"] > 0.1).sum() >= 2  # … with forces 15 % off
+    assert grains.loc[wrong, "solved"] and grains.loc[wrong, "misfit"] < 0.05  # fits its pixels
+    assert (loaded["error"] > off).sum() >= 2  # … with forces that far off

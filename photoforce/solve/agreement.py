@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from photoforce.quality import two_sided
-from photoforce.solve.assemble import MIN_TWO_SIDED
+from photoforce.solve.assemble import MIN_TWO_SIDED, solved_own_fits
 from photoforce.solve.calibrate import mark_poor
 from photoforce.solve.options import SolveOptions
 from photoforce.solve.result import GrainFit
@@ -100,10 +100,7 @@ def flag_contested(fits: list[GrainFit], rows: list[np.ndarray], contacts: pd.Da
     opts : SolveOptions
         The frame's options.
     """
-    own = np.full((len(contacts), 2), np.nan)  # the solved fits' (f_n, f_t) per row
-    for fit, rr in zip(fits, rows, strict=True):
-        if fit.solved:
-            own[rr] = np.column_stack((fit.f_n, fit.f_t))
+    own = solved_own_fits(fits, rows, len(contacts))
     table = contacts[["contact_id", "i", "j"]].assign(f_n_fit=own[:, 0], f_t_fit=own[:, 1])
     blamed = set(contested_grains(two_sided(table), opts.disagreement,
                                   opts.disagreement_spread))

@@ -105,15 +105,22 @@ def frame_tables(fits: list[GrainFit], grains: pd.DataFrame, contacts: pd.DataFr
     return g, c
 
 
+def solved_own_fits(fits: list[GrainFit], rows: list[np.ndarray], n_rows: int) -> np.ndarray:
+    """(n_rows, 4): per directed contact row, its solved grain's own (f_n, f_t, σ_n, σ_t)
+    (N); NaN where the grain is not solved."""
+    own = np.full((n_rows, 4), np.nan)
+    for fit, rr in zip(fits, rows, strict=True):
+        if fit.solved:
+            own[rr] = np.column_stack((fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err))
+    return own
+
+
 def _solved_sides(fits: list[GrainFit], rows: list[np.ndarray],
                   contacts: pd.DataFrame) -> pd.DataFrame:
     """The contacts whose two grains are both solved: one row per contact (``contact_id``,
     ``i``, ``j``) with each side's fit (``n``, ``t``: f_n, f_t in N; ``sn``, ``st``: their
     standard errors), suffixes ``_i`` and ``_j`` (:func:`photoforce.quality.pair_sides`)."""
-    own = np.full((len(contacts), 4), np.nan)  # each solved grain's (f_n, f_t, σ_n, σ_t)
-    for fit, rr in zip(fits, rows, strict=True):
-        if fit.solved:
-            own[rr] = np.column_stack((fit.f_n, fit.f_t, fit.f_n_err, fit.f_t_err))
+    own = solved_own_fits(fits, rows, len(contacts))
     columns = ["n", "t", "sn", "st"]
     return pair_sides(contacts[["contact_id", "i", "j"]].assign(
         **{k: own[:, c] for c, k in enumerate(columns)}), columns)

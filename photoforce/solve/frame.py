@@ -65,7 +65,7 @@ from photoforce.tables import check_contacts, check_grains
 RESPONSE_QUANTILE = 25  # % of the calibration grains: responses compared on their best fits
 RESOLVE_ROUNDS = 3  # unresolved calibration grains replaced by the next by G² this often …
 MAX_RESOLVE_ROUNDS = 12  # … and on, while fewer than MIN_RADIUS_GRAINS are trusted (a stiff
-# frame's next grains by G² are stiff too: an 8-fringe frame kept one, fitted no radius offset)
+# frame's next grains by G² are stiff too: an 8-fringe frame kept two, fitted no radius offset)
 RESCUE_PROBES = 3  # poor calibration fits whose rescue decides whether the frame rescues: on a
 # noise-free 24-disk frame the one probe (the most fringes) could not be rescued, the frame
 # ran without the rescue, and a grain that it fits exactly was refused (3 of 38 contacts)
